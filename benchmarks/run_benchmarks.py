@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -52,45 +54,108 @@ def master_run(path: Path, stop: float) -> float:
     return timed_master_run(load_scenario(path, {"experiment.stop": stop}))
 
 
-def instrumented(path: Path, steps: int) -> dict:
-    """Time inside FMU calls per unit, and the floor loop on the same instances."""
-    sc = load_scenario(path, {"experiment.stop": 1.0})
-    m = Master(System(sc), progress=False)
-    m.start()
-    units = m.order
-    h = sc.experiment.step
-    per_unit = {u.name: {"push": 0.0, "step": 0.0, "pull": 0.0} for u in units}
-    pc = time.perf_counter
-    t = 0.0
-    for k in range(steps):  # the master's Gauss-Seidel step with timers around each call
-        for u in units:
-            m._gather(u.name)
-            a = pc()
-            u.push()
-            b = pc()
-            u.step(t, h)
-            c = pc()
-            u.pull()
-            d = pc()
-            pu = per_unit[u.name]
-            pu["push"] += b - a
-            pu["step"] += c - b
-            pu["pull"] += d - c
-        m._communicate(k + 1, m.gs_refresh)
-        t += h
-    # floor: the same FMI calls, nothing else
-    t0 = pc()
-    for _ in range(steps):
-        for u in units:
-            u._push()
-            u._step(t, h)
-            u._pull()
-        t += h
-    floor = (pc() - t0) / steps
-    m.free()
-    inside = sum(sum(v.values()) for v in per_unit.values()) / steps
-    return {"inside_fmu_calls_us": inside * 1e6, "floor_us": floor * 1e6,
-            "per_unit_us": {n: {k: v / steps * 1e6 for k, v in d.items()} for n, d in per_unit.items()}}
+class _Replay:
+    """The floor: the exact FMI calls of one master run, replayed with nothing else.
+
+    A master run with logging wrappers on every unit's raw set/doStep/get records each call and
+    its input values; the FMU states are then restored to the start and the same calls, with the
+    same arguments, are made from a prebuilt list.  The replay must end with outputs bit-identical
+    to the run's (checked): then it did exactly the master's FMU work, and step cost - floor is the
+    master's own cost (gathering inputs, the NaN/Inf guard, the bond monitor, recording, the loop).
+    """
+
+    def __init__(self, path: Path, stop: float):
+        import ctypes
+
+        from cosim.units import _raw
+
+        sc = load_scenario(path, {"experiment.stop": stop})
+        self.master = m = Master(System(sc), progress=False)
+        m.start()
+        self.steps = int(round(stop / sc.experiment.step))
+        self.units = m.order
+        self.states = [u.get_state() for u in self.units]
+        log: list = []
+        saved = {}
+        for u in self.units:
+            push, step, pull = saved[u.name] = (u._push, u._step, u._pull)
+
+            def rec_push(u=u, push=push):
+                log.append((u, "set", u.in_vals[: u.n_in].copy()))
+                return push()
+
+            def rec_step(t, h, u=u, step=step):
+                log.append((u, "doStep", t, h))
+                return step(t, h)
+
+            def rec_pull(u=u, pull=pull):
+                log.append((u, "get"))
+                return pull()
+
+            u._push, u._step, u._pull = rec_push, rec_step, rec_pull
+        free, m.free = m.free, lambda: None  # keep the instances for the replay
+        res = m.run()
+        m.free = free
+        assert res.completed, res.error
+        for u in self.units:
+            u._push, u._step, u._pull = saved[u.name]
+        self.y_run = m.Y.copy()
+        vp, sz, dbl = ctypes.c_void_p, ctypes.c_size_t, ctypes.c_double
+        fn = {}
+        for u in self.units:
+            if u.fmi_version.startswith("3"):
+                raise RuntimeError(f"replay floor: unit {u.name} is FMI 3 (only FMI 2 is replayed)")
+            dll, c = u._fmu.dll, vp(u._fmu.component)
+            fn[u.name] = (c, _raw(dll.fmi2SetReal, u.python_slave), _raw(dll.fmi2DoStep, u.python_slave),
+                          _raw(dll.fmi2GetReal, u.python_slave),
+                          ctypes.c_int(0))  # the states are restored: earlier states may be set
+        self.keep = []  # the recorded input arrays the set calls point at
+        self.calls = []
+        for entry in log:
+            u, kind = entry[0], entry[1]
+            c, set_f, step_f, get_f, fin = fn[u.name]
+            if kind == "set":
+                vals = entry[2]
+                self.keep.append(vals)
+                self.calls.append((u.name, kind, set_f, (c, vp(ctypes.addressof(u._in_vr)), sz(u.n_in),
+                                                         vp(vals.ctypes.data))))
+            elif kind == "doStep":
+                self.calls.append((u.name, kind, step_f, (c, dbl(entry[2]), dbl(entry[3]), fin)))
+            else:
+                self.calls.append((u.name, kind, get_f, (c, vp(ctypes.addressof(u._out_vr)), sz(u.n_out),
+                                                         vp(u.out_vals.ctypes.data))))
+
+    def _restore(self) -> None:
+        for u, st in zip(self.units, self.states, strict=True):
+            u.set_state(st)
+
+    def floor_us(self) -> float:
+        """Wall time per macro step of the bare replay."""
+        self._restore()
+        calls = [(f, a) for _, _, f, a in self.calls]
+        t0 = time.perf_counter()
+        for f, a in calls:
+            f(*a)
+        wall = time.perf_counter() - t0
+        if not np.array_equal(self.master.Y, self.y_run):
+            raise RuntimeError("the replay did not reproduce the run's outputs: the floor is not the same work")
+        return wall / self.steps * 1e6
+
+    def per_unit_us(self) -> dict:
+        """Replay with a timer around each call: {unit: {set, doStep, get}} in us per macro step."""
+        self._restore()
+        acc = {u.name: {"set": 0.0, "doStep": 0.0, "get": 0.0} for u in self.units}
+        pc = time.perf_counter
+        for name, kind, f, a in self.calls:
+            t0 = pc()
+            f(*a)
+            acc[name][kind] += pc() - t0
+        return {n: {k: v / self.steps * 1e6 for k, v in d.items()} for n, d in acc.items()}
+
+    def free(self) -> None:
+        for u, st in zip(self.units, self.states, strict=True):
+            u.free_state(st)
+        self.master.free()
 
 
 def ecos_ratio(stop: float, reps: int) -> dict | None:
@@ -133,35 +198,52 @@ def main() -> int:
     ensure_fmus()
     reps = 3 if args.quick else 5
     stop = 1.0 if args.quick else 3.0
-    steps = 3000 if args.quick else 10000
     out: dict = {"machine": {"python": sys.version.split()[0], "platform": platform.platform(),
-                             "processor": platform.processor() or platform.machine()}}
+                             "processor": platform.processor() or platform.machine(),
+                             "load_average_1min": _load()}}
+    replays = {k: _Replay(p, stop) for k, p in SCENARIOS.items()}
     walls: dict[str, list[float]] = {k: [] for k in SCENARIOS}
-    for _ in range(reps):  # alternate the scenarios, median of the repetitions
+    floors: dict[str, list[float]] = {k: [] for k in SCENARIOS}
+    for _ in range(reps):  # alternate master runs and floor replays, median of the repetitions
         for k, p in SCENARIOS.items():
             walls[k].append(master_run(p, stop))
+            floors[k].append(replays[k].floor_us())
     rows = []
-    for k, p in SCENARIOS.items():
+    for k in SCENARIOS:
         wall = statistics.median(walls[k])
-        step_us = wall / (stop / 1e-4) * 1e6
-        ins = instrumented(p, steps)
-        overhead = max(step_us - ins["inside_fmu_calls_us"], 0.0)
+        steps = replays[k].steps
+        step_us = wall / steps * 1e6
+        floor = statistics.median(floors[k])
+        overhead = step_us - floor
+        per_unit = replays[k].per_unit_us()
+        replays[k].free()
         out[k] = {"wall_s": wall, "simulated_s": stop, "real_time_factor": stop / wall, "step_us": step_us,
-                  "master_overhead_us": overhead, "master_overhead_fraction": overhead / step_us, **ins}
-        rows.append((k, step_us, ins["inside_fmu_calls_us"], ins["floor_us"], overhead / step_us, stop / wall))
+                  "floor_us": floor, "master_overhead_us": overhead, "master_overhead_fraction": overhead / step_us,
+                  "walls_s": walls[k], "floors_us": floors[k], "per_unit_us": per_unit}
+        rows.append((k, step_us, floor, overhead / step_us, stop / wall))
     out["ecos"] = ecos_ratio(stop, reps)
     out["doe"] = doe_throughput(0.5 if args.quick else 1.0)
-    print(f"{'scenario':<12}{'step [us]':>10}{'in FMU [us]':>13}{'floor [us]':>12}{'overhead':>10}{'x real time':>13}")
-    for k, s_, ins, fl, ov, rtf in rows:
-        print(f"{k:<12}{s_:>10.1f}{ins:>13.1f}{fl:>12.1f}{100 * ov:>9.1f}%{rtf:>13.2f}")
-    print("\nper-unit cost in the flight scenario [us per step]: push / doStep / get")
+    out["machine"]["load_average_1min_end"] = _load()
+    print(f"{'scenario':<12}{'step [us]':>10}{'floor [us]':>12}{'overhead':>10}{'x real time':>13}")
+    for k, s_, fl, ov, rtf in rows:
+        print(f"{k:<12}{s_:>10.1f}{fl:>12.1f}{100 * ov:>9.1f}%{rtf:>13.2f}")
+    print("\nper-unit cost in the flight scenario [us per macro step, replayed calls]: set / doStep / get")
     for n, d in out["flight"]["per_unit_us"].items():
-        print(f"  {n:<14}{d['push']:>7.1f}{d['step']:>8.1f}{d['pull']:>7.1f}")
+        print(f"  {n:<14}{d['set']:>7.1f}{d['doStep']:>8.1f}{d['get']:>7.1f}")
     for key in ("ecos", "doe"):
         print(f"\n{key}: {json.dumps(out[key])}")
     (ROOT / "benchmarks" / "results.json").write_text(json.dumps(out, indent=2))
     print(f"\nwritten {ROOT / 'benchmarks' / 'results.json'}")
     return 0
+
+
+def _load() -> float | None:
+    try:
+        import os
+
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
 
 
 if __name__ == "__main__":

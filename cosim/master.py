@@ -34,7 +34,7 @@ import numpy as np
 
 from .errors import InputError, UnitFailure
 from .system import System
-from .units import check_all_outputs
+from .units import FMI_OK_MAX, check_all_outputs
 
 
 @dataclass
@@ -115,6 +115,69 @@ class _BondMonitor:
                          "energy_residual_abs_J": float(self.e_abs[j]),
                          "energy_transferred_J": float(self.transferred[j]),
                          "momentum_residual_Nms": float(self.p_cum[j])} for j, b in enumerate(self.bonds)}
+
+
+class _BondBatch:
+    """Fixed-step bond monitoring in blocks: per step, two gathers into a preallocated block; the
+    energies of a whole block are then computed at once with the same operations, in the same
+    order, as :meth:`_BondMonitor.update` (bit-identical sums).  Per-step numpy work on five-element
+    vectors cost ~8 us of a ~95 us flight step; a block costs ~0.5 us per step.
+
+    The start-of-step values (``pos0``, ``eff0``) are the previous step's end values: at a fixed
+    step nothing changes the outputs between two steps.
+    """
+
+    def __init__(self, mon: _BondMonitor, size: int):
+        self.mon = mon
+        n = mon.n
+        self.n = n
+        self.size = size
+        self.u_idx = np.concatenate([mon.up_eff, mon.down_flow])
+        self.y_idx = np.concatenate([mon.up_pos, mon.up_flow, mon.down_eff])
+        self.u_rows = np.empty((size, 2 * n))
+        self.y_rows = np.empty((size + 1, 3 * n))  # row 0: the start of the block's first step
+        mon.Y.take(self.y_idx, out=self.y_rows[0])
+        self.j = 0
+        self.marks: list[tuple[int, int]] = []  # (recorded row, step in the block)
+
+    def capture(self) -> bool:
+        """Keep this step's held inputs and end outputs; True when the block is full."""
+        j = self.j
+        self.mon.U.take(self.u_idx, out=self.u_rows[j])
+        j += 1
+        self.mon.Y.take(self.y_idx, out=self.y_rows[j])
+        self.j = j
+        return j == self.size
+
+    def mark(self, row: int) -> None:
+        """Recorded row ``row`` shows the residuals after the last captured step."""
+        self.marks.append((row, self.j - 1))
+
+    def flush(self, h: float, data: np.ndarray, ncr: int) -> None:
+        """Accumulate the block into the monitor and fill the marked rows' residual columns."""
+        j, n, m = self.j, self.n, self.mon
+        if j == 0:
+            return
+        u, y1, y0 = self.u_rows[:j], self.y_rows[1:j + 1], self.y_rows[:j]
+        eff_held = u[:, :n]
+        e_up = np.where(m.has_pos, eff_held * (y1[:, :n] - y0[:, :n]), eff_held * y1[:, n:2 * n] * h)
+        e_down = u[:, n:] * h * 0.5 * (y0[:, 2 * n:] + y1[:, 2 * n:])
+        de = e_up - e_down
+        # running sums in step order, as the per-step loop adds them
+        e_run = np.add.accumulate(np.vstack([m.e_cum, de]))
+        p_run = np.add.accumulate(np.vstack([m.p_cum, h * (eff_held - y0[:, 2 * n:])]))
+        m.e_abs = np.add.accumulate(np.vstack([m.e_abs, np.abs(de)]))[-1]
+        m.transferred = np.add.accumulate(np.vstack([m.transferred, np.abs(e_down)]))[-1]
+        m.e_cum = e_run[-1].copy()
+        m.p_cum = p_run[-1].copy()
+        if self.marks:
+            rows = np.array([r for r, _ in self.marks], dtype=np.intp)
+            at = np.array([k + 1 for _, k in self.marks], dtype=np.intp)
+            data[rows, ncr::2] = e_run[at]
+            data[rows, ncr + 1::2] = p_run[at]
+            self.marks.clear()
+        self.y_rows[0] = self.y_rows[j]
+        self.j = 0
 
 
 class _Port:
@@ -374,14 +437,20 @@ class Master:
                 bar = None
         step_fn = {"jacobi": self._step_jacobi, "gauss-seidel": self._step_gauss_seidel,
                    "iterative": self._step_iterative, "ecco": None}[exp.algorithm]
-        if exp.algorithm == "gauss-seidel" and exp.extrapolation == "zoh" and \
+        if exp.algorithm in ("gauss-seidel", "jacobi") and exp.extrapolation == "zoh" and \
                 all(m == 1 for m in self.rates.values()):
             self._plan = self._fast_plan()
-            step_fn = self._step_gauss_seidel_fast
+            if exp.algorithm == "gauss-seidel":
+                self._refresh = self._fast_plan(self.gs_refresh)
+                step_fn = self._step_gauss_seidel_fast
+            else:
+                self._refresh = self._fast_plan([u for u in self.topo if u.name in self.ft_units])
+                step_fn = self._step_jacobi_fast
         k = 0
         rejected = 0
         iterations = 0
         ecco = _EccoController(exp) if variable else None
+        batch = _BondBatch(bonds, min(n_steps, 1024)) if nb and not variable else None
         # bond values before a step (held inputs and the downstream effort at the start)
         err_state = np.seterr(all="ignore")  # an overflowing unit is caught by the NaN/Inf guard
         try:
@@ -394,7 +463,7 @@ class Master:
                     break
                 if interrupted["flag"]:
                     raise KeyboardInterrupt
-                if nb:
+                if nb and batch is None:
                     bonds.start()
                 if variable:
                     h, nrej, nit = self._step_ecco(t, h, k, bonds, ecco)
@@ -405,7 +474,10 @@ class Master:
                 if not math.isfinite(self.Y.sum()):  # NaN/Inf guard: one reduction per step
                     check_all_outputs(self.units.values())  # names the unit where it started
                 # power-bond monitor (DESIGN.md section 3): energy each side sees over the step
-                if nb:
+                full = False
+                if batch is not None:
+                    full = batch.capture()
+                elif nb:
                     bonds.update(h)
                 t = exp.start + (k + 1) * h if not variable else t + h
                 k += 1
@@ -417,10 +489,14 @@ class Master:
                     times[n_rec] = t
                     row = data[n_rec]
                     self.Y.take(rec_idx, out=row[:ncr])
-                    if nb:
+                    if batch is not None:
+                        batch.mark(n_rec)
+                    elif nb:
                         row[ncr::2] = bonds.e_cum
                         row[ncr + 1::2] = bonds.p_cum
                     n_rec += 1
+                if full:
+                    batch.flush(h, data, ncr)
                 if bar is not None:
                     bar.update(1)
         except UnitFailure as exc:
@@ -432,6 +508,8 @@ class Master:
             stop_reason = "interrupted"
             error = f"interrupted by the user at t = {t:.6g} s"
         finally:
+            if batch is not None:  # the steps completed before a failure or Ctrl-C count too
+                batch.flush(h, data, ncr)
             np.seterr(**err_state)
             if bar is not None:
                 bar.close()
@@ -469,29 +547,79 @@ class Master:
         self._communicate(k + 1)
         return 1
 
-    def _fast_plan(self):
-        """Per-unit (unit, source indices, input view, factor, offset) for the single-rate,
-        zero-order-hold step loops: no dictionary look-up or branch per unit and step."""
+    def _fast_plan(self, units=None):
+        """Per unit (unit, source indices, input view, factor, offset, set, doStep, get) for the
+        single-rate, zero-order-hold loops: no dictionary look-up, branch or method frame per
+        unit and call (``Unit.fast_calls``)."""
         plan = []
-        for u in self.order:
+        for u in self.order if units is None else units:
             p = self.ports[u.name]
-            plan.append((u, p.src if p.n else None, p.view, p.factor if p.transform else None, p.offset))
+            plan.append((u, p.src if p.n else None, p.view, p.factor if p.transform else None, p.offset,
+                         *u.fast_calls()))
         return plan
 
     def _step_gauss_seidel_fast(self, t: float, h: float, k: int) -> int:
         take = self.Y.take
-        for u, src, view, factor, offset in self._plan:
+        t1 = t + h
+        for u, src, view, factor, offset, put, advance, fetch in self._plan:
             if src is not None:
                 take(src, out=view)
                 if factor is not None:
                     view *= factor
                     view += offset
-            u.push()
-            u.step(t, h)
-            u.pull()
-        if self.gs_refresh:
-            self._communicate(k + 1, self.gs_refresh)
+            s = put()
+            if s > FMI_OK_MAX:
+                raise u.failed_call("set", s, t, h)
+            s = advance(t, h)
+            if s > FMI_OK_MAX:
+                raise u.failed_call("doStep", s, t, h)
+            u.time = t1
+            s = fetch()
+            if s > FMI_OK_MAX:
+                raise u.failed_call("get", s, t, h)
+        self._refresh_fast(t, h)
         return 1
+
+    def _step_jacobi_fast(self, t: float, h: float, k: int) -> int:
+        take = self.Y.take
+        t1 = t + h
+        plan = self._plan
+        for u, src, view, factor, offset, put, advance, _ in plan:  # all inputs from time t
+            if src is not None:
+                take(src, out=view)
+                if factor is not None:
+                    view *= factor
+                    view += offset
+            s = put()
+            if s > FMI_OK_MAX:
+                raise u.failed_call("set", s, t, h)
+            s = advance(t, h)
+            if s > FMI_OK_MAX:
+                raise u.failed_call("doStep", s, t, h)
+            u.time = t1
+        for u, *_, fetch in plan:
+            s = fetch()
+            if s > FMI_OK_MAX:
+                raise u.failed_call("get", s, t, h)
+        self._refresh_fast(t, h)
+        return 1
+
+    def _refresh_fast(self, t: float, h: float) -> None:
+        """Feed-through pass at the new communication point over ``self._refresh`` (the single-rate
+        form of :meth:`_communicate`)."""
+        take = self.Y.take
+        for u, src, view, factor, offset, put, _, fetch in self._refresh:
+            if src is not None:
+                take(src, out=view)
+                if factor is not None:
+                    view *= factor
+                    view += offset
+            s = put()
+            if s > FMI_OK_MAX:
+                raise u.failed_call("set", s, t, h)
+            s = fetch()
+            if s > FMI_OK_MAX:
+                raise u.failed_call("get", s, t, h)
 
     def _step_gauss_seidel(self, t: float, h: float, k: int) -> int:
         lin = self.exp.extrapolation == "linear"

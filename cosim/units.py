@@ -95,9 +95,14 @@ def _float_type(t: str) -> str:
                                                               else t)
 
 
-def _raw(fn):
-    """The C function behind a ctypes function, as a prototype-free callable returning int."""
-    f = ctypes.CFUNCTYPE(ctypes.c_int)(ctypes.cast(fn, ctypes.c_void_p).value)
+def _raw(fn, keep_gil: bool = False):
+    """The C function behind a ctypes function, as a prototype-free callable returning int.
+
+    ``keep_gil``: call without releasing the GIL (``PYFUNCTYPE``).  A pythonfmu FMU takes the GIL
+    again at once to run its Python slave, so releasing it first is pure cost (about 0.35 us per
+    call, 6 us per flight step: benchmarks/); other FMUs are called with the GIL released."""
+    proto = ctypes.PYFUNCTYPE if keep_gil else ctypes.CFUNCTYPE
+    f = proto(ctypes.c_int)(ctypes.cast(fn, ctypes.c_void_p).value)
     f.argtypes = None
     return f
 
@@ -110,6 +115,7 @@ class Unit:
         self.path = Path(fmu)
         self._dir: Path | None = None
         self._fmu = None
+        self.python_slave = False  # a pythonfmu FMU (its binary runs a Python slave in this process)
         self._instantiated = False
         self._terminated = False
         self._fatal = False  # an FMI call returned fatal: no further call, not even freeInstance
@@ -188,6 +194,7 @@ class Unit:
         ident = self.md.coSimulation.modelIdentifier
         # pythonfmu passes even its error messages to the logger only with loggingOn
         pythonfmu = "pythonfmu" in (self.md.generationTool or "").lower()
+        self.python_slave = pythonfmu
         logging_on = pythonfmu
         _SINKS[self._env] = self.messages
         try:
@@ -330,9 +337,10 @@ class Unit:
             # Raw function pointers without argtypes, called with ready-made ctypes arguments:
             # ctypes then converts nothing, which saves 2-3 us per call (benchmarks/).
             vp, sz, dbl = ctypes.c_void_p, ctypes.c_size_t, ctypes.c_double
-            set_f = _raw(dll.fmi2SetReal)
-            get_f = _raw(dll.fmi2GetReal)
-            step_f = _raw(dll.fmi2DoStep)
+            keep = self.python_slave
+            set_f = _raw(dll.fmi2SetReal, keep)
+            get_f = _raw(dll.fmi2GetReal, keep)
+            step_f = _raw(dll.fmi2DoStep, keep)
             c = vp(comp)
             in_args = (c, ctypes.cast(self._in_vr, vp), sz(self.n_in), ctypes.cast(self._in_ptr, vp))
             out_args = (c, ctypes.cast(self._out_vr, vp), sz(self.n_out), ctypes.cast(self._out_ptr, vp))
@@ -370,6 +378,23 @@ class Unit:
         if status > FMI_OK_MAX:
             raise self._failed(status, f"doStep from t = {t:.6g} s, h = {h:.3g} s", t)
         self.time = t + h
+
+    def fast_calls(self):
+        """``(set, doStep, get)``: the raw bound calls, each returning the FMI status.
+
+        For the master's single-rate loops, which call them directly (one Python frame less per
+        call than :meth:`push`, :meth:`step`, :meth:`pull`) and hand a status above
+        ``FMI_OK_MAX`` to :meth:`failed_call`; the caller keeps :attr:`time` up to date."""
+        return self._push, self._step, self._pull
+
+    def failed_call(self, call: str, status: int, t: float, h: float) -> UnitFailure:
+        """The error of a :meth:`fast_calls` call (``call``: 'set', 'doStep' or 'get') that
+        returned ``status`` in the step from ``t`` of size ``h``: the same as the slow path's."""
+        if call == "set":
+            return self._failed(status, f"setting inputs ({', '.join(self.input_names)})", t)
+        if call == "doStep":
+            return self._failed(status, f"doStep from t = {t:.6g} s, h = {h:.3g} s", t)
+        return self._failed(status, "getting outputs", t + h)
 
     # --- state --------------------------------------------------------------------------
     def get_state(self):
