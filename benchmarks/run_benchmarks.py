@@ -19,6 +19,7 @@ Runs alternate and the median of several repetitions is reported: these machines
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import platform
 import statistics
@@ -47,11 +48,11 @@ def ensure_fmus() -> None:
         subprocess.run([sys.executable, str(ROOT / "build_fmus.py")], check=True)
 
 
-def master_run(path: Path, stop: float) -> float:
+def master_run(path: Path, stop: float, info: dict | None = None) -> float:
     """Wall time of a full master run (recording and bond monitor on, no progress bar)."""
     from timing import timed_master_run
 
-    return timed_master_run(load_scenario(path, {"experiment.stop": stop}))
+    return timed_master_run(load_scenario(path, {"experiment.stop": stop}), info=info)
 
 
 class _Replay:
@@ -65,8 +66,6 @@ class _Replay:
     """
 
     def __init__(self, path: Path, stop: float):
-        import ctypes
-
         from cosim.units import _raw
 
         sc = load_scenario(path, {"experiment.stop": stop})
@@ -94,8 +93,22 @@ class _Replay:
 
             u._push, u._step, u._pull = rec_push, rec_step, rec_pull
         free, m.free = m.free, lambda: None  # keep the instances for the replay
-        res = m.run()
-        m.free = free
+        # the wrappers see the calls of the Python loop; the native loop makes the same calls
+        # (tests/test_steploop.py: bit-identical results)
+        import os
+
+        before = os.environ.get("COSIM_STEP_LOOP")
+        os.environ["COSIM_STEP_LOOP"] = "python"
+        try:
+            res = m.run()
+        finally:
+            m.free = free
+            if before is None:
+                del os.environ["COSIM_STEP_LOOP"]
+            else:
+                os.environ["COSIM_STEP_LOOP"] = before
+        if not log:
+            raise RuntimeError("the capture run made no FMI call")
         assert res.completed, res.error
         for u in self.units:
             u._push, u._step, u._pull = saved[u.name]
@@ -124,6 +137,38 @@ class _Replay:
             else:
                 self.calls.append((u.name, kind, get_f, (c, vp(ctypes.addressof(u._out_vr)), sz(u.n_out),
                                                          vp(u.out_vals.ctypes.data))))
+
+        # the same calls as C structures, for the C replay (no ctypes call per FMI call)
+        from cosim import steploop
+
+        self.c_replay = steploop.replay_function()
+        self.c_calls = (steploop.CallT * len(log))()
+        raw = {u.name: u.raw_fmi2() for u in self.units}
+        kinds = {"set": steploop.OP_SET, "doStep": steploop.OP_STEP, "get": steploop.OP_GET}
+        vals_of_set = iter(self.keep)
+        for c, entry in zip(self.c_calls, log, strict=True):
+            u, kind = entry[0], entry[1]
+            r = raw[u.name]
+            c.kind, c.component = kinds[kind], r["component"]
+            c.fn = r[kind]
+            if kind == "set":
+                c.vr, c.n, c.values = r["in_vr"], u.n_in, next(vals_of_set).ctypes.data
+            elif kind == "get":
+                c.vr, c.n, c.values = r["out_vr"], u.n_out, u.out_vals.ctypes.data
+            else:
+                c.t, c.h, c.final_step = entry[2], entry[3], 0
+
+    def c_floor_us(self) -> float | None:
+        """Wall time per macro step of the replay made from C (None: no compiler)."""
+        if self.c_replay is None:
+            return None
+        self._restore()
+        t0 = time.perf_counter()
+        failed = self.c_replay(ctypes.addressof(self.c_calls), len(self.c_calls))
+        wall = time.perf_counter() - t0
+        if failed >= 0 or not np.array_equal(self.master.Y, self.y_run):
+            raise RuntimeError("the C replay did not reproduce the run's outputs: the floor is not the same work")
+        return wall / self.steps * 1e6
 
     def _restore(self) -> None:
         for u, st in zip(self.units, self.states, strict=True):
@@ -204,29 +249,45 @@ def main() -> int:
     replays = {k: _Replay(p, stop) for k, p in SCENARIOS.items()}
     walls: dict[str, list[float]] = {k: [] for k in SCENARIOS}
     floors: dict[str, list[float]] = {k: [] for k in SCENARIOS}
+    c_floors: dict[str, list[float]] = {k: [] for k in SCENARIOS}
+    loops: dict[str, str] = {}
     for _ in range(reps):  # alternate master runs and floor replays, median of the repetitions
         for k, p in SCENARIOS.items():
-            walls[k].append(master_run(p, stop))
+            info: dict = {}
+            walls[k].append(master_run(p, stop, info))
+            loops[k] = info["step_loop"]
             floors[k].append(replays[k].floor_us())
+            cf = replays[k].c_floor_us()
+            if cf is not None:
+                c_floors[k].append(cf)
     rows = []
     for k in SCENARIOS:
         wall = statistics.median(walls[k])
         steps = replays[k].steps
         step_us = wall / steps * 1e6
-        floor = statistics.median(floors[k])
+        floor_ct = statistics.median(floors[k])
+        floor_c = statistics.median(c_floors[k]) if c_floors[k] else None
+        # the floor the master is held to: the calls made from C when the master's loop is C
+        floor = floor_c if floor_c is not None and loops[k] == "native" else floor_ct
         overhead = step_us - floor
         per_unit = replays[k].per_unit_us()
         replays[k].free()
         out[k] = {"wall_s": wall, "simulated_s": stop, "real_time_factor": stop / wall, "step_us": step_us,
-                  "floor_us": floor, "master_overhead_us": overhead, "master_overhead_fraction": overhead / step_us,
-                  "walls_s": walls[k], "floors_us": floors[k], "per_unit_us": per_unit}
-        rows.append((k, step_us, floor, overhead / step_us, stop / wall))
+                  "step_loop": loops[k], "floor_us": floor, "floor_c_replay_us": floor_c,
+                  "floor_ctypes_replay_us": floor_ct, "master_overhead_us": overhead,
+                  "master_overhead_fraction": overhead / step_us, "walls_s": walls[k], "floors_ctypes_us": floors[k],
+                  "floors_c_us": c_floors[k], "per_unit_us": per_unit}
+        rows.append((k, step_us, floor_c, floor_ct, overhead / step_us, stop / wall, loops[k]))
     out["ecos"] = ecos_ratio(stop, reps)
     out["doe"] = doe_throughput(0.5 if args.quick else 1.0)
     out["machine"]["load_average_1min_end"] = _load()
-    print(f"{'scenario':<12}{'step [us]':>10}{'floor [us]':>12}{'overhead':>10}{'x real time':>13}")
-    for k, s_, fl, ov, rtf in rows:
-        print(f"{k:<12}{s_:>10.1f}{fl:>12.1f}{100 * ov:>9.1f}%{rtf:>13.2f}")
+    print(f"{'scenario':<12}{'loop':>8}{'step [us]':>11}{'floor C':>10}{'floor ctypes':>14}{'overhead':>10}"
+          f"{'x real time':>13}")
+    for k, s_, fc, fl, ov, rtf, loop in rows:
+        fcs = f"{fc:>10.1f}" if fc is not None else f"{'-':>10}"
+        print(f"{k:<12}{loop:>8}{s_:>11.1f}{fcs}{fl:>14.1f}{100 * ov:>9.1f}%{rtf:>13.2f}")
+    print("floor C / floor ctypes: the run's exact FMI calls replayed from C / through ctypes, nothing else; "
+          "overhead = (step - floor) / step against the floor of the loop that ran")
     print("\nper-unit cost in the flight scenario [us per macro step, replayed calls]: set / doStep / get")
     for n, d in out["flight"]["per_unit_us"].items():
         print(f"  {n:<14}{d['set']:>7.1f}{d['doStep']:>8.1f}{d['get']:>7.1f}")

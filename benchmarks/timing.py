@@ -5,8 +5,9 @@ from __future__ import annotations
 import time
 
 
-def timed_master_run(sc, record: list[str] | None = None) -> float:
-    """Seconds spent in ``Master.run`` for scenario ``sc`` (instantiation excluded)."""
+def timed_master_run(sc, record: list[str] | None = None, info: dict | None = None) -> float:
+    """Seconds spent in ``Master.run`` for scenario ``sc`` (instantiation excluded); ``info``
+    receives which step loop ran ("native" or "python")."""
     from cosim.master import Master
     from cosim.system import System
 
@@ -16,4 +17,6 @@ def timed_master_run(sc, record: list[str] | None = None) -> float:
     res = m.run()
     wall = time.perf_counter() - t0
     assert res.completed, res.error
+    if info is not None:
+        info["step_loop"] = m.step_loop
     return wall

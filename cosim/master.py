@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import steploop
 from .errors import InputError, UnitFailure
 from .system import System
 from .units import FMI_OK_MAX, check_all_outputs
@@ -220,6 +221,8 @@ class Master:
             if c.dst_unit in self.ft_units and pos[c.src_unit] >= pos[c.dst_unit]:
                 late.add(c.dst_unit)
         self.gs_refresh = [u for u in self.topo if u.name in late]
+        self.step_loop = "python"  # which loop ran the last run: "native" (cosim.steploop) or "python"
+        self.step_loop_note = ""  # why not native, when it could have been
         self._started = False
 
     # --- set-up ----------------------------------------------------------------------
@@ -451,10 +454,47 @@ class Master:
         iterations = 0
         ecco = _EccoController(exp) if variable else None
         batch = _BondBatch(bonds, min(n_steps, 1024)) if nb and not variable else None
-        # bond values before a step (held inputs and the downstream effort at the start)
+        native = None
+        if step_fn in (self._step_gauss_seidel_fast, self._step_jacobi_fast):
+            native = self._native_loop(rec_idx, dec, ncol, batch)
+        self.step_loop = "native" if native is not None else "python"
         err_state = np.seterr(all="ignore")  # an overflowing unit is caught by the NaN/Inf guard
         try:
-            while True:
+            while native is not None and k < n_steps:  # blocks of steps in C (cosim.steploop)
+                if interrupted["flag"]:
+                    raise KeyboardInterrupt
+                n = min(n_steps - k, 1024 if batch is None else batch.size - batch.j)
+                if n_rec + n // dec + 1 > cap:
+                    cap = max(2 * cap, n_rec + n // dec + 1)
+                    times = np.resize(times, cap)
+                    data = np.resize(data, (cap, ncol))
+                j0 = batch.j if batch is not None else 0
+                done, fail, op, status, rows = native.run(
+                    k, n, exp.start, h, times[n_rec:], data[n_rec:],
+                    batch.u_rows[j0:] if batch is not None else None,
+                    batch.y_rows[j0 + 1:] if batch is not None else None)
+                if batch is not None:
+                    first = k + (dec - (k + 1) % dec) % dec  # first recorded step of the block
+                    batch.marks += [(n_rec + r, j0 + first - k + r * dec) for r in range(rows)]
+                    batch.j = j0 + done
+                n_rec += rows
+                k += done
+                t = exp.start + k * h if k else exp.start
+                for u in self.order:
+                    u.time = t
+                if bar is not None:
+                    bar.update(done)
+                if fail == steploop.FAIL_CALL:
+                    u, call = native.failed_op(op)
+                    raise u.failed_call(call, status, t, h)
+                if fail == steploop.FAIL_NONFINITE:
+                    for u in self.order:
+                        u.time = t + h
+                    check_all_outputs(self.units.values())  # names the unit where it started
+                    raise UnitFailure("master", t + h, "an output is not finite")
+                if batch is not None and batch.j == batch.size:
+                    batch.flush(h, data, ncr)
+            while native is None:
                 if variable:
                     if t >= exp.stop - 1e-12 * max(1.0, abs(exp.stop)):
                         break
@@ -519,7 +559,7 @@ class Master:
         summary = bonds.summary()
         return RunResult(times[:n_rec].copy(), all_cols, data[:n_rec].copy(), completed, stop_reason,
                          error, k, rejected, iterations, _time.perf_counter() - t_wall, summary,
-                         self.system.describe())
+                         {**self.system.describe(), "step_loop": self.step_loop})
 
     # --- algorithms --------------------------------------------------------------------
     def _communicate(self, k_next: int, units=None) -> None:
@@ -546,6 +586,30 @@ class Master:
             self.Y_prev[:] = self.Y_prev_next
         self._communicate(k + 1)
         return 1
+
+    def _native_loop(self, rec_idx: np.ndarray, dec: int, ncol: int, batch: _BondBatch | None):
+        """The plan of the single-rate loop in C (cosim.steploop), or None (the Python loop runs):
+        an FMI 3 unit, no compiler, or ``COSIM_STEP_LOOP=python``."""
+        if any(not u.fmi_version.startswith("2") for u in self.order):
+            self.step_loop_note = "an FMI 3.0 unit: the native loop calls FMI 2.0"
+            return None
+        fn, why = steploop.load_library()
+        if fn is None:
+            self.step_loop_note = why
+            return None
+        index = {u.name: j for j, u in enumerate(self.order)}
+        S, T, G = steploop.OP_SET, steploop.OP_STEP, steploop.OP_GET
+        if self.exp.algorithm == "gauss-seidel":
+            ops = [(op, index[u.name]) for u in self.order for op in (S, T, G)]
+        else:  # Jacobi: every unit steps on the outputs of time t, then all outputs are read
+            ops = [(op, index[u.name]) for u in self.order for op in (S, T)] + \
+                  [(G, index[u.name]) for u in self.order]
+        ops += [(op, index[u.name]) for u, *_ in self._refresh for op in (S, G)]
+        ports = [(src, factor, offset) for _, src, _, factor, offset, *_ in self._plan]
+        self.step_loop_note = ""
+        return steploop.NativeLoop(fn, self.order, ports, ops, self.Y, self.U, rec_idx, dec, ncol,
+                                   batch.u_idx if batch is not None else None,
+                                   batch.y_idx if batch is not None else None)
 
     def _fast_plan(self, units=None):
         """Per unit (unit, source indices, input view, factor, offset, set, doStep, get) for the

@@ -305,6 +305,7 @@ class Unit:
         array of length ``len(outputs)`` that receives the outputs.
         """
         final = 0 if rollback else 1
+        self._final = final
         for n in inputs + outputs:
             if self.var(n).type != "Real":
                 raise InputError(f"unit {self.name!r}: {n!r} is {self.var(n).type}; only Real "
@@ -378,6 +379,22 @@ class Unit:
         if status > FMI_OK_MAX:
             raise self._failed(status, f"doStep from t = {t:.6g} s, h = {h:.3g} s", t)
         self.time = t + h
+
+    def raw_fmi2(self) -> dict:
+        """Addresses for a native step loop (cosim.steploop) of this bound FMI 2.0 unit: the
+        component, fmi2SetReal / fmi2DoStep / fmi2GetReal, the value-reference arrays, and the
+        ``noSetFMUStatePriorToCurrentPoint`` flag of its doStep calls."""
+        if not self.fmi_version.startswith("2"):
+            raise ValueError(f"unit {self.name!r} is FMI {self.fmi_version}: the native loop calls FMI 2.0")
+        dll = self._fmu.dll
+
+        def addr(f) -> int:
+            return ctypes.cast(f, ctypes.c_void_p).value
+
+        return {"component": ctypes.c_void_p(self._fmu.component).value, "set": addr(dll.fmi2SetReal),
+                "doStep": addr(dll.fmi2DoStep), "get": addr(dll.fmi2GetReal),
+                "in_vr": ctypes.addressof(self._in_vr), "out_vr": ctypes.addressof(self._out_vr),
+                "final": self._final}
 
     def fast_calls(self):
         """``(set, doStep, get)``: the raw bound calls, each returning the FMI status.
