@@ -27,6 +27,7 @@ processed in ``initialize``: all outputs are 0 at the start time.  See docs/phys
 """
 
 import math
+from math import ceil, floor
 
 from sada_physics import SadaSlave
 
@@ -93,41 +94,59 @@ class Sade(SadaSlave):
             self.fail(f"dac_full_scale = {self.dac_full_scale} must be positive when dac_bits > 0")
 
         # --- precomputed constants (immutable: floats, ints, tuples) ---------------------
-        self._mode_id = MODES.index(mode)  # 0 microstep, 1 fullstep_current, 2 fullstep_voltage
-        mu = self.microsteps if self._mode_id == 0 else 1
-        self._mu = mu
-        self._n4 = 4 * mu
-        self._dtheta = HALF_PI / mu
+        mode_id = MODES.index(mode)  # 0 microstep, 1 fullstep_current, 2 fullstep_voltage
+        mu = self.microsteps if mode_id == 0 else 1
+        dtheta = HALF_PI / mu
         # cos/sin of r pi/(2 mu), r = 0..4mu-1, exact at the quadrant points.
         exact = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
-        cos_t = []
-        sin_t = []
+        phases = []
         for r in range(4 * mu):
             if r % mu == 0:
-                c, s = exact[r // mu]
+                phases.append(exact[r // mu])
             else:
-                c, s = math.cos(r * self._dtheta), math.sin(r * self._dtheta)
-            cos_t.append(c)
-            sin_t.append(s)
-        self._cos = tuple(cos_t)
-        self._sin = tuple(sin_t)
+                phases.append((math.cos(r * dtheta), math.sin(r * dtheta)))
+        # What a sample commands depends on the table index r = n mod 4mu only (and on the width
+        # gate, which sets both phases to 0): the current references after gain, offset and DAC, or
+        # in the voltage mode the clipped phase voltages.  Tabulated once, same operations.
+        vs = self.supply_voltage
+        if mode_id == 2:
+            vpk = self.peak_voltage
+
+            def command(p1, p2):
+                v1 = vpk * p1
+                v2 = vpk * p2
+                return (vs if v1 > vs else (-vs if v1 < -vs else v1),
+                        vs if v2 > vs else (-vs if v2 < -vs else v2))
+        else:
+            amp1 = self.peak_current
+            amp2 = (1.0 + self.gain_error_coil2) * self.peak_current
+            off1 = self.offset_coil1
+            off2 = self.offset_coil2
+            bits = self.dac_bits
+            lsb = 2.0 * self.dac_full_scale / (1 << bits) if bits > 0 else 0.0
+            code_min = -(1 << (bits - 1)) if bits > 0 else 0
+            code_max = (1 << (bits - 1)) - 1 if bits > 0 else 0
+
+            def dac(i):
+                if lsb == 0.0:
+                    return i
+                code = floor(i / lsb + 0.5)
+                return (code_max if code > code_max else (code_min if code < code_min else code)) * lsb
+
+            def command(p1, p2):
+                return dac(amp1 * p1 + off1), dac(amp2 * p2 + off2)
+
         self._rate = float(self.controller_rate)
+        # Full-step position s(t) = _s0 + _srd t and the direction flag: attributes of their own,
+        # the composite SADA FMU (cosim/composite.py) changes them at run time.
         self._s0 = self.initial_electrical_angle / HALF_PI  # full steps
         self._srd = self.step_rate * self.direction  # full steps per second, signed
         self._fwd = self.direction > 0
-        self._gate = self._mode_id != 0 and self.width < 1.0
-        self._amp1 = self.peak_current
-        self._amp2 = (1.0 + self.gain_error_coil2) * self.peak_current
-        if self.dac_bits > 0:
-            self._lsb = 2.0 * self.dac_full_scale / (1 << self.dac_bits)
-            self._code_min = -(1 << (self.dac_bits - 1))
-            self._code_max = (1 << (self.dac_bits - 1)) - 1
-        else:
-            self._lsb = 0.0
-            self._code_min = 0
-            self._code_max = 0
-        self._vs = self.supply_voltage
-        self._kiT = self.ki / self._rate
+        # Everything else advance() needs, in one tuple (one load per step).
+        self._consts = (
+            mode_id == 2, mu, 4 * mu, tuple(command(c, s) for c, s in phases), command(0.0, 0.0),
+            mode_id != 0 and self.width < 1.0, self.width, vs, -vs, self.kp, self.ki / self._rate, dtheta,
+        )
 
         # --- states ----------------------------------------------------------------------
         self._k = 0  # index of the next sample not yet processed (t_s = k / controller_rate)
@@ -140,112 +159,82 @@ class Sade(SadaSlave):
         self.electrical_angle = 0.0
         self.microstep_count = 0.0
 
-    def _dac(self, i: float) -> float:
-        lsb = self._lsb
-        if lsb == 0.0:
-            return i
-        code = math.floor(i / lsb + 0.5)
-        if code > self._code_max:
-            code = self._code_max
-        elif code < self._code_min:
-            code = self._code_min
-        return code * lsb
-
     def advance(self, t, h):
         rate = self._rate
         # Sample window t <= k/rate < t + h, in index units with a round-off tolerance.
-        lo = t * rate
         hi = (t + h) * rate
         tol = SAMPLE_TOL + INDEX_ULP * abs(hi)
         k = self._k
-        k_first = math.ceil(lo - tol)
+        k_first = ceil(t * rate - tol)
         if k < k_first:  # start time > 0 or a master that skipped time: no sample before t
             k = k_first
-        if k >= hi - tol:
+        end = hi - tol
+        if k >= end:
             return  # no sample in this step: outputs hold (zero-order hold)
-        mode_id = self._mode_id
-        mu = self._mu
-        n4 = self._n4
-        cos_t = self._cos
-        sin_t = self._sin
+        voltage_mode, mu, n4, commands, gated_off, gate, width, vs, nvs, kp, kiT, dtheta = self._consts
         s0 = self._s0
         srd = self._srd
-        gate = self._gate
-        width = self.width
-        fwd = self._fwd
-        vs = self._vs
-        kp = self.kp
-        kiT = self._kiT
-        amp1 = self._amp1
-        amp2 = self._amp2
-        off1 = self.offset_coil1
-        off2 = self.offset_coil2
-        quant = self._lsb != 0.0
         i1 = self.coil1_i
         i2 = self.coil2_i
         x1 = self._x1
         x2 = self._x2
-        v1 = v2 = r1 = r2 = 0.0
-        n = 0
-        while k < hi - tol:
+        while True:
             # --- reference: quantised electrical angle at t_s = k / rate ------------------
             xs = (s0 + srd * (k / rate)) * mu
-            n = math.floor(xs + SAMPLE_TOL)
-            m = n % n4
-            p1 = cos_t[m]
-            p2 = sin_t[m]
+            n = floor(xs + SAMPLE_TOL)
+            r1, r2 = commands[n % n4]
             if gate:
                 frac = xs - n  # position inside the full step (mu = 1), in [-tol, 1)
-                if fwd:
+                if self._fwd:
                     on = frac + SAMPLE_TOL < width
                 else:  # time runs from frac = 1 down to 0: elapsed fraction is 1 - frac
                     on = 1.0 - frac <= width + SAMPLE_TOL
                 if not on:
-                    p1 = p2 = 0.0
-            if mode_id == 2:
-                # --- open-loop voltage full step ------------------------------------------
-                v1 = self.peak_voltage * p1
-                v2 = self.peak_voltage * p2
-                v1 = vs if v1 > vs else (-vs if v1 < -vs else v1)
-                v2 = vs if v2 > vs else (-vs if v2 < -vs else v2)
+                    r1, r2 = gated_off
+            if voltage_mode:  # open-loop voltage full step: the table holds the phase voltages
+                v1 = r1
+                v2 = r2
                 r1 = r2 = 0.0
             else:
-                r1 = amp1 * p1 + off1
-                r2 = amp2 * p2 + off2
-                if quant:
-                    r1 = self._dac(r1)
-                    r2 = self._dac(r2)
                 # --- PI coil 1 -------------------------------------------------------------
                 e = r1 - i1
                 vu = kp * e + x1
                 if vu > vs:
                     v1 = vs
                     integ = e < 0.0
-                elif vu < -vs:
-                    v1 = -vs
+                elif vu < nvs:
+                    v1 = nvs
                     integ = e > 0.0
                 else:
                     v1 = vu
                     integ = True
                 if integ:
                     x1 += kiT * e
-                    x1 = vs if x1 > vs else (-vs if x1 < -vs else x1)
+                    if x1 > vs:
+                        x1 = vs
+                    elif x1 < nvs:
+                        x1 = nvs
                 # --- PI coil 2 -------------------------------------------------------------
                 e = r2 - i2
                 vu = kp * e + x2
                 if vu > vs:
                     v2 = vs
                     integ = e < 0.0
-                elif vu < -vs:
-                    v2 = -vs
+                elif vu < nvs:
+                    v2 = nvs
                     integ = e > 0.0
                 else:
                     v2 = vu
                     integ = True
                 if integ:
                     x2 += kiT * e
-                    x2 = vs if x2 > vs else (-vs if x2 < -vs else x2)
+                    if x2 > vs:
+                        x2 = vs
+                    elif x2 < nvs:
+                        x2 = nvs
             k += 1
+            if not k < end:  # the loop condition `k < end` (true on entry, checked above)
+                break
         self._k = k
         self._x1 = x1
         self._x2 = x2
@@ -253,5 +242,5 @@ class Sade(SadaSlave):
         self.coil2_v = v2
         self.coil1_i_ref = r1
         self.coil2_i_ref = r2
-        self.electrical_angle = n * self._dtheta
+        self.electrical_angle = n * dtheta
         self.microstep_count = float(n)

@@ -15,8 +15,9 @@ rotor's momentum change so that momentum is conserved exactly
 """
 
 import math
+from math import cos, sin, tanh
 
-from sada_physics import SadaSlave, smooth_friction, substeps
+from sada_physics import SadaSlave, substeps
 
 HALF_PI = 0.5 * math.pi
 
@@ -96,124 +97,210 @@ class StepperMotor(SadaSlave):
                             (4, self.torque_harmonic_4, self.torque_harmonic_4_phase))
             if h != 0.0
         )
-        self._phi = self.initial_angle
-        self._w = 0.0
-        self._i1 = 0.0
-        self._i2 = 0.0
-        self._zh = 0.0  # Dahl bristle deflection of the hysteresis drag (rad)
-        self._publish(0.0)
+        self._consts = self._constants()
+        phi = self.initial_angle
+        f1, f2, t_em = self._torque(phi, 0.0, 0.0)
+        # State (phi, w, i1, i2, zh), zh the Dahl bristle deflection of the hysteresis drag (rad),
+        # followed by f1, f2 and T_em at that state (advance() starts its first RK4 stage from them).
+        self._state = (phi, 0.0, 0.0, 0.0, 0.0, f1, f2, t_em)
+        self.shaft_out_phi = phi
+        self.shaft_out_w = 0.0
+        self.coil1_i = 0.0
+        self.coil2_i = 0.0
+        self.housing_tz = 0.0
+        self.electromagnetic_torque = t_em
+        self.angular_momentum = self.rotor_inertia * 0.0  # Jr w
 
-    # f1, f2 of the module docstring at electrical angle x
-    def _shape(self, x: float):
-        s = math.sin(x)
-        c = math.cos(x)
-        f1 = -s
-        f2 = c
-        for k, h, p in self._harm:
-            f1 -= h * math.sin(k * x + p)
-            f2 -= h * math.sin(k * (x - HALF_PI) + p)
-        return f1, f2
+    def _constants(self) -> tuple:
+        """Everything advance() needs that is fixed during a run, in one tuple (one load per step).
 
-    def _isat(self, i: float) -> float:
-        s = self.saturation_current
-        return s * math.tanh(i / s) if s > 0.0 else i
-
-    def _rhs(self, phi, w, i1, i2, zh, v1, v2, tau):
-        """Derivatives and T_em for state (phi, w, i1, i2, zh)."""
-        nr = self.rotor_teeth
-        f1, f2 = self._shape(nr * phi)
-        km = self._Km
-        t_em = km * (self._isat(i1) * f1 + self._isat(i2) * f2) \
-            - self.detent_torque * math.sin(4.0 * nr * phi + self.detent_phase)
-        tmh = self.hysteresis_torque
-        if self.friction_model == 1:
-            t_h = smooth_friction(w, tmh, tmh, 0.0, self.smooth_velocity)
-            dzh = 0.0
-        elif tmh > 0.0:
-            sig = self.hysteresis_stiffness
-            t_h = sig * zh
-            dzh = w - sig * abs(w) * zh / tmh
-        else:
-            t_h = 0.0
-            dzh = 0.0
-        inv_l = 1.0 / self.inductance
-        r = self._R
-        dw = (t_em - self.viscous_damping * w - t_h - tau) / self.rotor_inertia
-        di1 = (v1 - r * i1 - km * w * f1) * inv_l
-        di2 = (v2 - r * i2 - km * w * f2) * inv_l
-        return w, dw, di1, di2, dzh, t_em
-
-    def _rate(self, h: float, v1: float, v2: float, tau: float) -> float:
-        """Fastest eigenvalue magnitude (1/s) for the sub-step rule (bounds, state at step start).
-
-        Electrical pole R/L; torque-angle stiffness (fundamental and harmonics K h_K, detent
-        4 Nr Td) over Jr; viscous pole bm/Jr; electromechanical coupling Km/sqrt(L Jr)
-        (back-EMF loop); the fastest spatial frequency crossed, K_max Nr |w|; the hysteresis
-        drag: Dahl stick frequency sqrt(sigma/Jr) and bristle pole sigma |w| / Tmh, or the
-        largest slope of the smooth law Tmh / (v_s Jr) sech^2(w / v_s) over the speeds the
-        rotor can reach within the macro step (inputs held).
+        Each value is formed with the same float operations, in the same order, as when it was
+        evaluated inline, so the results do not change by a bit.
         """
         nr = self.rotor_teeth
         j = self.rotor_inertia
-        w = self._w
-        km = abs(self._Km)
-        td = abs(self.detent_torque)
-        shape = 1.0 + sum(k * abs(hk) for k, hk, _ in self._harm)
-        order = max([1] + [k for k, _, _ in self._harm] + ([4] if td > 0.0 else []))
-        k_mag = nr * km * (abs(self._i1) + abs(self._i2)) * shape + 4.0 * nr * td
-        rate = max(self._R / self.inductance, math.sqrt(k_mag / j), self.viscous_damping / j,
-                   order * nr * abs(w), km * shape / math.sqrt(self.inductance * j))
         tmh = self.hysteresis_torque
-        if tmh > 0.0 and self.friction_model == 0:
-            sig = self.hysteresis_stiffness
-            rate = max(rate, math.sqrt(sig / j), sig * abs(w) / tmh)
-        elif tmh > 0.0 and self.friction_model == 1:
-            # Speeds reachable within the step: second-order Taylor bound from the net
-            # acceleration at the start and a bound of its rate of change (stiffness times
-            # speed, Km times the current slew), a factor 2 for margin.
-            _, dw, di1, di2, _, _ = self._rhs(self._phi, w, self._i1, self._i2, self._zh,
-                                              v1, v2, tau)
-            jerk = (k_mag * abs(w) + km * shape * (abs(di1) + abs(di2))) / j
-            reach = 2.0 * (h * abs(dw) + 0.5 * h * h * jerk)
-            x = max(0.0, abs(w) - reach) / self.smooth_velocity
-            e = math.exp(-2.0 * x)  # sech^2(x) = 4 e^-2x / (1 + e^-2x)^2, no overflow
-            rate = max(rate, tmh / (self.smooth_velocity * j) * 4.0 * e / (1.0 + e) ** 2)
-        return rate
+        vs = self.smooth_velocity
+        sig = self.hysteresis_stiffness
+        # Hysteresis drag law: Dahl element, smooth T_h = Tmh tanh(w / v_s) (0 for v_s <= 0, as
+        # sada_physics.smooth_friction), or none (T_h = 0).
+        dahl = self.friction_model == 0 and tmh > 0.0
+        smooth = self.friction_model == 1 and not vs <= 0.0
+        # Sub-step rule (see advance): the terms of the fastest eigenvalue that do not depend on the state.
+        km_abs = abs(self._Km)
+        td_abs = abs(self.detent_torque)
+        shape = 1.0 + sum(k * abs(hk) for k, hk, _ in self._harm)
+        order = max([1] + [k for k, _, _ in self._harm] + ([4] if td_abs > 0.0 else []))
+        others = [self.viscous_damping / j, km_abs * shape / math.sqrt(self.inductance * j)]
+        if dahl:
+            others.append(math.sqrt(sig / j))
+        rate0 = self._R / self.inductance  # as max(): the first argument stays unless another is larger
+        for r in others:
+            if r > rate0:
+                rate0 = r
+        smooth_rate = tmh > 0.0 and self.friction_model == 1
+        return (
+            # right-hand side (Eq. 1-2)
+            nr, 4.0 * nr, self._Km, self._R, 1.0 / self.inductance, j, self.viscous_damping,
+            self.detent_torque, self.detent_phase, self.saturation_current > 0.0, self.saturation_current,
+            dahl, smooth, sig, tmh, vs, tuple((float(k), h, p) for k, h, p in self._harm),
+            # sub-step rule
+            nr * km_abs, 4.0 * nr * td_abs, shape, km_abs * shape, order * nr, rate0, smooth_rate,
+            tmh / (vs * j) * 4.0 if smooth_rate else 0.0,
+        )
+
+    def _torque(self, phi: float, i1: float, i2: float):
+        """f1, f2 of the module docstring at x = Nr phi, and T_em (advance() inlines the same operations)."""
+        x = self.rotor_teeth * phi
+        f1 = -sin(x)
+        f2 = cos(x)
+        for k, h, p in self._harm:
+            f1 -= h * sin(k * x + p)
+            f2 -= h * sin(k * (x - HALF_PI) + p)
+        s = self.saturation_current
+        if s > 0.0:
+            i1 = s * tanh(i1 / s)
+            i2 = s * tanh(i2 / s)
+        t_em = self._Km * (i1 * f1 + i2 * f2) \
+            - self.detent_torque * sin(4.0 * self.rotor_teeth * phi + self.detent_phase)
+        return f1, f2, t_em
 
     def advance(self, t, h):
+        (nr, nr4, km, r, inv_l, jr, bm, td, dph, sat, isat, dahl, smooth, sig, tmh, vs, harm,
+         kgain, kdet, shape, kms, wgain, rate, smooth_rate, csmooth) = self._consts
         v1 = self.coil1_v
         v2 = self.coil2_v
         tau = self.shaft_out_tau
-        n = substeps(h, self._rate(h, v1, v2, tau))
+        a0, a1, a2, a3, a4, f1, f2, t_em = self._state
+
+        # --- sub-step rule: fastest eigenvalue magnitude (1/s) at the step start ----------
+        # Electrical pole R/L; torque-angle stiffness (fundamental and harmonics K h_K, detent
+        # 4 Nr Td) over Jr; viscous pole bm/Jr; electromechanical coupling Km/sqrt(L Jr)
+        # (back-EMF loop); the fastest spatial frequency crossed, K_max Nr |w|; the hysteresis
+        # drag: Dahl stick frequency sqrt(sigma/Jr) and bristle pole sigma |w| / Tmh, or the
+        # largest slope of the smooth law Tmh / (v_s Jr) sech^2(w / v_s) over the speeds the
+        # rotor can reach within the macro step (inputs held).  The constant terms are folded
+        # into `rate` by _constants(); each `if x > rate` is one more argument of max().
+        aw = abs(a1)
+        k_mag = kgain * (abs(a2) + abs(a3)) * shape + kdet
+        x = math.sqrt(k_mag / jr)
+        if x > rate:
+            rate = x
+        x = wgain * aw
+        if x > rate:
+            rate = x
+        if dahl:
+            x = sig * aw / tmh
+            if x > rate:
+                rate = x
+        elif smooth_rate:
+            # Speeds reachable within the step: second-order Taylor bound from the net
+            # acceleration at the start and a bound of its rate of change (stiffness times
+            # speed, Km times the current slew), a factor 2 for margin.
+            kw = km * a1
+            dw = (t_em - bm * a1 - tmh * tanh(a1 / vs) - tau) / jr
+            di1 = (v1 - r * a2 - kw * f1) * inv_l
+            di2 = (v2 - r * a3 - kw * f2) * inv_l
+            jerk = (k_mag * aw + kms * (abs(di1) + abs(di2))) / jr
+            reach = 2.0 * (h * abs(dw) + 0.5 * h * h * jerk)
+            x = aw - reach
+            x = (x if x > 0.0 else 0.0) / vs
+            e = math.exp(-2.0 * x)  # sech^2(x) = 4 e^-2x / (1 + e^-2x)^2, no overflow
+            x = csmooth * e / (1.0 + e) ** 2
+            if x > rate:
+                rate = x
+        n = substeps(h, rate)
+
+        # --- classical RK4 on (phi, w, i1, i2, zh), n sub-steps -------------------------
+        # One evaluation of the right-hand side per pass at the point y; `stage` says which
+        # RK4 stage it is.  The k1, k2, k3 slopes are kept as p, q, s; the increments keep
+        # the operation order of  a += dt/6 (k1 + 2 (k2 + k3) + k4).
         dt = h / n
-        a0, a1, a2, a3, a4 = self._phi, self._w, self._i1, self._i2, self._zh
-        w0 = a1
-        f = self._rhs
         hd = 0.5 * dt
         d6 = dt / 6.0
-        for _ in range(n):  # classical RK4, states unrolled (plain floats, no containers)
-            p1, q1, r1, s1, u1, _ = f(a0, a1, a2, a3, a4, v1, v2, tau)
-            p2, q2, r2, s2, u2, _ = f(a0 + hd * p1, a1 + hd * q1, a2 + hd * r1, a3 + hd * s1, a4 + hd * u1,
-                                      v1, v2, tau)
-            p3, q3, r3, s3, u3, _ = f(a0 + hd * p2, a1 + hd * q2, a2 + hd * r2, a3 + hd * s2, a4 + hd * u2,
-                                      v1, v2, tau)
-            p4, q4, r4, s4, u4, _ = f(a0 + dt * p3, a1 + dt * q3, a2 + dt * r3, a3 + dt * s3, a4 + dt * u3,
-                                      v1, v2, tau)
-            a0 += d6 * (p1 + 2.0 * (p2 + p3) + p4)
-            a1 += d6 * (q1 + 2.0 * (q2 + q3) + q4)
-            a2 += d6 * (r1 + 2.0 * (r2 + r3) + r4)
-            a3 += d6 * (s1 + 2.0 * (s2 + s3) + s4)
-            a4 += d6 * (u1 + 2.0 * (u2 + u3) + u4)
-        self._phi, self._w, self._i1, self._i2, self._zh = a0, a1, a2, a3, a4
-        # Stator torque on the rotor integrated over the step = Jr dw + tau h (Eq. 1), exact.
-        self._publish(-(self.rotor_inertia * (self._w - w0) / h + tau))
+        w0 = a1
+        y0, y1, y2, y3, y4 = a0, a1, a2, a3, a4
+        stage = 1
+        while n:  # sub-steps left
+            # derivatives at y (Eq. 1-2); f1, f2 and T_em at y are known
+            if dahl:
+                t_h = sig * y4
+                d4 = y1 - sig * abs(y1) * y4 / tmh
+            elif smooth:
+                t_h = tmh * tanh(y1 / vs)
+                d4 = 0.0
+            else:
+                t_h = 0.0
+                d4 = 0.0
+            kw = km * y1
+            d1 = (t_em - bm * y1 - t_h - tau) / jr
+            d2 = (v1 - r * y2 - kw * f1) * inv_l
+            d3 = (v2 - r * y3 - kw * f2) * inv_l
+            # next evaluation point (d phi/dt = y1)
+            if stage == 1:
+                p0 = y1
+                p1 = d1
+                p2 = d2
+                p3 = d3
+                p4 = d4
+                y0 = a0 + hd * y1
+                y1 = a1 + hd * d1
+                y2 = a2 + hd * d2
+                y3 = a3 + hd * d3
+                y4 = a4 + hd * d4
+                stage = 2
+            elif stage == 2:
+                q0 = y1
+                q1 = d1
+                q2 = d2
+                q3 = d3
+                q4 = d4
+                y0 = a0 + hd * y1
+                y1 = a1 + hd * d1
+                y2 = a2 + hd * d2
+                y3 = a3 + hd * d3
+                y4 = a4 + hd * d4
+                stage = 3
+            elif stage == 3:
+                s0 = y1
+                s1 = d1
+                s2 = d2
+                s3 = d3
+                s4 = d4
+                y0 = a0 + dt * y1
+                y1 = a1 + dt * d1
+                y2 = a2 + dt * d2
+                y3 = a3 + dt * d3
+                y4 = a4 + dt * d4
+                stage = 4
+            else:
+                a0 += d6 * (p0 + 2.0 * (q0 + s0) + y1)
+                a1 += d6 * (p1 + 2.0 * (q1 + s1) + d1)
+                a2 += d6 * (p2 + 2.0 * (q2 + s2) + d2)
+                a3 += d6 * (p3 + 2.0 * (q3 + s3) + d3)
+                a4 += d6 * (p4 + 2.0 * (q4 + s4) + d4)
+                y0, y1, y2, y3, y4 = a0, a1, a2, a3, a4
+                n -= 1
+                stage = 1
+            # f1, f2 and T_em at the new point (same operations as _torque)
+            x = nr * y0
+            f1 = -sin(x)
+            f2 = cos(x)
+            if harm:
+                for k, hk, pk in harm:
+                    f1 -= hk * sin(k * x + pk)
+                    f2 -= hk * sin(k * (x - HALF_PI) + pk)
+            if sat:
+                t_em = km * (isat * tanh(y2 / isat) * f1 + isat * tanh(y3 / isat) * f2) - td * sin(nr4 * y0 + dph)
+            else:
+                t_em = km * (y2 * f1 + y3 * f2) - td * sin(nr4 * y0 + dph)
 
-    def _publish(self, housing_tz: float):
-        self.shaft_out_phi = self._phi
-        self.shaft_out_w = self._w
-        self.coil1_i = self._i1
-        self.coil2_i = self._i2
-        self.housing_tz = housing_tz
-        self.electromagnetic_torque = self._rhs(self._phi, self._w, self._i1, self._i2, self._zh,
-                                                0.0, 0.0, 0.0)[5]
-        self.angular_momentum = self.rotor_inertia * self._w
+        self._state = (a0, a1, a2, a3, a4, f1, f2, t_em)
+        self.shaft_out_phi = a0
+        self.shaft_out_w = a1
+        self.coil1_i = a2
+        self.coil2_i = a3
+        # Stator torque on the rotor integrated over the step = Jr dw + tau h (Eq. 1), exact.
+        self.housing_tz = -(jr * (a1 - w0) / h + tau)
+        self.electromagnetic_torque = t_em
+        self.angular_momentum = jr * a1
