@@ -15,16 +15,21 @@ Wave generator (WG) motion is imposed by the motor (held over the step), the out
 
 T_ob is the output bearing (LuGre static + viscous, bristle z_ob in the RK4 state), T_ib and
 T_mesh the input bearing and the tooth mesh (LuGre at the imposed WG velocity, bristles advanced
-with the exact ``lugre_step``).  ``housing_tz`` is the exact momentum balance of the unit
-(conventions rule 8).  Equations, choices and limits: docs/physics/harmonic_drive.md.
+with the exact ``lugre_step``, as ``lugre_advance``).  ``housing_tz`` is the exact momentum balance
+of the unit (conventions rule 8).  Equations, choices and limits: docs/physics/harmonic_drive.md.
+
+Speed: the output-body law and its RK4 are closures built once in ``initialize`` (no attribute look-ups
+and no closure construction per step), with a branch-free version for the default configuration.
 """
 
 import math
 
-from sada_physics import SadaSlave, lugre_step, smooth_friction, substeps
+from sada_physics import SadaSlave, lugre_advance, smooth_friction, substeps
 
 
 class HarmonicDrive(SadaSlave):
+    __slots__ = ("_flex", "_integrate")  # closures over the parameters (initialize), not state
+
     description = ("Harmonic Drive 1:N after Taghirad & Belanger 1998: compliance (linear or K1/K2/K3, "
                    "Dahl hysteresis), damping, bearing and mesh friction, backlash, kinematic error")
 
@@ -143,140 +148,52 @@ class HarmonicDrive(SadaSlave):
         kh = k_small if hyst else 0.0
         a1, a2 = self.kinematic_error_1x, self.kinematic_error_2x
         ke = a1 != 0.0 or a2 != 0.0
-        self._ke_order = 2.0 if a2 != 0.0 else (1.0 if a1 != 0.0 else 0.0)
         lugre = self.friction_model == 0
         f_ob = self.output_bearing_coulomb
         lugre_out = lugre and f_ob > 0.0
         smooth_out = (not lugre) and f_ob > 0.0
         sig_ob = f_ob / self.output_presliding if lugre_out else 0.0
         b_ob = self.output_bearing_viscous
-        # constants of the output-body right-hand side (a tuple: immutable, snapshot-safe)
-        self._c = (1.0 / n, self.initial_output_angle, ke, a1, self.kinematic_error_1x_phase,
-                   a2, self.kinematic_error_2x_phase, pw, self.stiffness, k1, k2, k3, t1, t2, d1, d2,
-                   0.5 * self.backlash, self.structural_damping, hyst, kh, t_hyst, 1.0 / j_o,
-                   lugre_out, smooth_out, f_ob, sig_ob, b_ob, self.smooth_velocity_output)
         # rate bound that does not depend on the state (1/s)
         rate = max(math.sqrt((k_max + kh) / j_o), self.structural_damping / j_o, b_ob / j_o)
         if lugre_out:
             rate = max(rate, math.sqrt(sig_ob / j_o))
         if smooth_out:
             rate = max(rate, f_ob / (self.smooth_velocity_output * j_o))
-        self._rate0 = rate
-        self._lugre_out = lugre_out
-        self._sig_ob = sig_ob
-        self._f_ob = f_ob
-        self._hyst = hyst
-        self._kh_over_th = kh / t_hyst if hyst else 0.0
-        self._ke = ke
-        self._inv_n = 1.0 / n
+        # Flexspline law and output-body RK4: closures over the constants, built once (slots: not
+        # part of the state snapshot).
+        self._flex, self._integrate = _output_body(
+            1.0 / n, self.initial_output_angle, ke, a1, self.kinematic_error_1x_phase, a2,
+            self.kinematic_error_2x_phase, pw, self.stiffness, k1, k2, k3, t1, t2, d1, d2, 0.5 * self.backlash,
+            self.structural_damping, hyst, kh, t_hyst, 1.0 / j_o, lugre_out, smooth_out, f_ob, sig_ob, b_ob,
+            self.smooth_velocity_output, rate, 2.0 if a2 != 0.0 else (1.0 if a1 != 0.0 else 0.0),
+            kh / t_hyst if hyst else 0.0)
         # input side (imposed WG velocity)
         self._lugre_in = lugre
         pre = self.input_presliding
         self._sig_ib = self.input_bearing_coulomb / pre if lugre and pre > 0.0 else 0.0
         # bristle stiffness from the breakaway level (the larger of static and Coulomb)
         self._sig_m = max(self.mesh_static, self.mesh_coulomb) / pre if lugre and pre > 0.0 else 0.0
+        # mesh Stribeck level g_m(v) = Fc + (Fs - Fc) exp(-(v/vs)^2) (sada_physics.stribeck_level)
+        self._mesh_stribeck = self.mesh_stribeck_velocity > 0.0 and self.mesh_static != self.mesh_coulomb
+        self._mesh_dg = self.mesh_static - self.mesh_coulomb
         self._b_in = self.input_bearing_viscous + self.mesh_viscous
         self._ripple = self.bearing_ripple != 0.0
         # states
         phi_wg = self.shaft_in_phi
-        self._phi = self._theta_k(phi_wg)  # zero deflection at start
+        # zero deflection at start: theta_k(phi_wg)
+        tk = phi_wg * (1.0 / n) + self.initial_output_angle
+        if ke:
+            tk += a1 * math.sin(phi_wg + self.kinematic_error_1x_phase) + a2 * math.sin(
+                2.0 * phi_wg + self.kinematic_error_2x_phase)
+        self._phi = tk
         self._w = 0.0
         self._z = 0.0     # output bearing bristle (rad)
         self._th = 0.0    # hysteresis torque T_h (N.m)
         self._zib = 0.0   # input bearing bristle (rad at the WG)
         self._zm = 0.0    # mesh bristle (rad at the WG)
         self.housing_tz = 0.0
-        self._publish(phi_wg, self.shaft_in_w, self.shaft_out_tau)
-
-    def _theta_k(self, phi_wg: float) -> float:
-        c = self._c
-        tk = phi_wg * c[0] + c[1]
-        if c[2]:
-            tk += c[3] * math.sin(phi_wg + c[4]) + c[5] * math.sin(2.0 * phi_wg + c[6])
-        return tk
-
-    # --- output-body dynamics ------------------------------------------------------------
-    def _kernel(self, phi_in: float, w_in: float, tau: float):
-        """Right-hand side of (phi_o, w_o, z_ob, T_h) with the step's held inputs bound in."""
-        (inv_n, theta0, ke, a1, p1, a2, p2, pw, k_lin, k1, k2, k3, t1, t2, d1, d2, hb, c, hyst, kh,
-         t_hyst, j_inv, lugre_out, smooth_out, f_ob, sig_ob, b_ob, v_so) = self._c
-        sin = math.sin
-        cos = math.cos
-        tanh = math.tanh
-
-        def rhs(s, phi, w, z, th):
-            pwg = phi_in + w_in * s
-            if ke:
-                x1 = pwg + p1
-                x2 = 2.0 * pwg + p2
-                tk = pwg * inv_n + theta0 + a1 * sin(x1) + a2 * sin(x2)
-                gear = inv_n + a1 * cos(x1) + 2.0 * a2 * cos(x2)
-            else:
-                tk = pwg * inv_n + theta0
-                gear = inv_n
-            delta = tk - phi
-            dd = w_in * gear - w
-            contact = True
-            de = delta
-            if hb > 0.0:
-                if delta > hb:
-                    de = delta - hb
-                elif delta < -hb:
-                    de = delta + hb
-                else:
-                    contact = False
-            if contact:
-                if pw:
-                    a = de if de >= 0.0 else -de
-                    if a <= d1:
-                        ts = k1 * a
-                    elif a <= d2:
-                        ts = t1 + k2 * (a - d1)
-                    else:
-                        ts = t2 + k3 * (a - d2)
-                    if de < 0.0:
-                        ts = -ts
-                else:
-                    ts = k_lin * de
-                tfs = ts + c * dd
-                if hyst:
-                    tfs += th
-                    dth = kh * (dd - abs(dd) * th / t_hyst)
-                else:
-                    dth = 0.0
-            else:
-                tfs = 0.0
-                # unloaded inside the gap: the Dahl element relaxes with the relative motion
-                dth = -kh * abs(dd) * th / t_hyst if hyst else 0.0
-            if lugre_out:
-                tob = sig_ob * z + b_ob * w
-                dz = w - sig_ob * abs(w) * z / f_ob
-            elif smooth_out:
-                tob = f_ob * tanh(w / v_so) + b_ob * w
-                dz = 0.0
-            else:
-                tob = b_ob * w
-                dz = 0.0
-            return w, (tfs - tob - tau) * j_inv, dz, dth, tfs, delta, gear
-
-        return rhs
-
-    def _rate(self, w_in: float, w: float) -> float:
-        """Fastest eigenvalue magnitude (1/s) of the output-body dynamics at output speed ``w``."""
-        rate = self._rate0
-        if self._lugre_out:
-            r = self._sig_ob * abs(w) / self._f_ob
-            if r > rate:
-                rate = r
-        if self._ke:
-            r = abs(w_in) * self._ke_order
-            if r > rate:
-                rate = r
-        if self._hyst:
-            r = self._kh_over_th * (abs(w_in) * self._inv_n + abs(w))
-            if r > rate:
-                rate = r
-        return rate
+        self._publish(phi_wg, self.shaft_in_w)
 
     def advance(self, t, h):
         if not h > 0.0:
@@ -287,46 +204,28 @@ class HarmonicDrive(SadaSlave):
         tau = self.shaft_out_tau
         received = self.shaft_in_tau  # what the motor applies during this step (rule 8)
         w0 = self._w
-        # RK4 with the sub-step re-sized from the state at every sub-step (rate * dt <= 0.5,
-        # the rule of sada_physics.substeps): the LuGre bristle rate sigma0 |w| / Fc grows with
-        # the speed reached inside the step, so a count fixed at the step start is not enough.
-        n_min = substeps(h, self._rate(w_in, w0))
-        f = self._kernel(phi_in, w_in, tau)
-        y0, y1, y2, y3 = self._phi, self._w, self._z, self._th
-        s = 0.0
-        dt_max = h / n_min
-        while s < h:
-            rate = self._rate(w_in, y1)
-            dt = 0.5 / rate if rate * dt_max > 0.5 else dt_max
-            if s + dt > h * (1.0 - 1e-12):
-                dt = h - s
-            hd = 0.5 * dt
-            d6 = dt / 6.0
-            a0, a1, a2, a3, _, _, _ = f(s, y0, y1, y2, y3)
-            b0, b1, b2, b3, _, _, _ = f(s + hd, y0 + hd * a0, y1 + hd * a1, y2 + hd * a2, y3 + hd * a3)
-            c0, c1, c2, c3, _, _, _ = f(s + hd, y0 + hd * b0, y1 + hd * b1, y2 + hd * b2, y3 + hd * b3)
-            e0, e1, e2, e3, _, _, _ = f(s + dt, y0 + dt * c0, y1 + dt * c1, y2 + dt * c2, y3 + dt * c3)
-            y0 += d6 * (a0 + 2.0 * (b0 + c0) + e0)
-            y1 += d6 * (a1 + 2.0 * (b1 + c1) + e1)
-            y2 += d6 * (a2 + 2.0 * (b2 + c2) + e2)
-            y3 += d6 * (a3 + 2.0 * (b3 + c3) + e3)
-            s += dt
-        self._phi, self._w, self._z, self._th = y0, y1, y2, y3
+        self._phi, w1, self._z, self._th = self._integrate(phi_in, w_in, tau, h, self._phi, w0, self._z, self._th)
+        self._w = w1
         # Input bearing and mesh bristles at the imposed (constant over the step) WG velocity:
         # the exact solution over h equals the composition of exact sub-step solutions.
         if self._lugre_in:
-            self._zib = lugre_step(self._zib, w_in, h, self.input_bearing_coulomb,
-                                   self.input_bearing_coulomb, 0.0, self._sig_ib)[0]
-            self._zm = lugre_step(self._zm, w_in, h, self.mesh_coulomb, self.mesh_static,
-                                  self.mesh_stribeck_velocity, self._sig_m)[0]
+            fc = self.input_bearing_coulomb
+            self._zib = lugre_advance(self._zib, w_in, h, fc, self._sig_ib)
+            g = self.mesh_coulomb
+            if self._mesh_stribeck:
+                r = w_in / self.mesh_stribeck_velocity
+                g = g + self._mesh_dg * math.exp(-r * r)
+            self._zm = lugre_advance(self._zm, w_in, h, g, self._sig_m)
         # Momentum balance of the unit over the step (exact): received - delivered - J dw/h.
-        self.housing_tz = received - tau - self._j * (self._w - w0) / h
-        self._publish(phi_in + w_in * h, w_in, tau)
+        self.housing_tz = received - tau - self._j * (w1 - w0) / h
+        self._publish(phi_in + w_in * h, w_in)
 
-    def _publish(self, phi_wg: float, w_in: float, tau: float):
+    def _publish(self, phi_wg: float, w_in: float):
         """Outputs at the current state for WG angle ``phi_wg`` (end of step)."""
-        _, _, _, _, tfs, delta, gear = self._kernel(phi_wg, w_in, tau)(
-            0.0, self._phi, self._w, self._z, self._th)
+        w = self._w
+        # phi_wg + w_in * 0.0 is the stage-time-0 angle phi_in + w_in s of the right-hand side (equal to
+        # phi_wg but for -0.0 and infinities; kept so that the outputs stay bit for bit the same)
+        tfs, _, delta, gear = self._flex(phi_wg + w_in * 0.0, w_in, self._phi, w, self._th)
         if self._lugre_in:
             t_in = self._sig_ib * self._zib + self._sig_m * self._zm
         else:
@@ -340,7 +239,196 @@ class HarmonicDrive(SadaSlave):
                                                    + self.bearing_ripple_phase)
         self.shaft_in_tau = tfs * gear + t_in
         self.shaft_out_phi = self._phi
-        self.shaft_out_w = self._w
+        self.shaft_out_w = w
         self.flexspline_torque = tfs
         self.deflection = delta
-        self.angular_momentum = self._j * self._w
+        self.angular_momentum = self._j * w
+
+
+# --- output-body dynamics ----------------------------------------------------------------
+def _output_body(inv_n, theta0, ke, ke1, p1, ke2, p2, pw, k_lin, k1, k2, k3, t1, t2, d1, d2, hb, c, hyst, kh,
+                 t_hyst, j_inv, lugre_out, smooth_out, f_ob, sig_ob, b_ob, v_so, rate0, ke_order, kh_over_th):
+    """Return ``(flex, integrate)`` for the output body, the unit's constants bound in once.
+
+    ``flex(pwg, w_in, phi, w, th)``: flexspline law ``(T_fs, dT_h/dt, delta, gear)`` at WG angle
+    ``pwg`` and WG speed ``w_in`` (module docstring).  ``integrate(phi_in, w_in, tau, h, phi, w, z,
+    th)``: RK4 of ``(phi_o, w_o, z_ob, T_h)`` over the macro step with the WG angle ``phi_in + w_in s``
+    at each stage time ``s``; returns the new state.  The default configuration (linear spring, no
+    backlash, kinematic error or hysteresis, LuGre output bearing) gets branch-free versions that do
+    the same operations.
+    """
+    sin = math.sin
+    cos = math.cos
+    tanh = math.tanh
+
+    def flex_general(pwg, w_in, phi, w, th):
+        if ke:
+            x1 = pwg + p1
+            x2 = 2.0 * pwg + p2
+            tk = pwg * inv_n + theta0 + ke1 * sin(x1) + ke2 * sin(x2)
+            gear = inv_n + ke1 * cos(x1) + 2.0 * ke2 * cos(x2)
+        else:
+            tk = pwg * inv_n + theta0
+            gear = inv_n
+        delta = tk - phi
+        dd = w_in * gear - w
+        contact = True
+        de = delta
+        if hb > 0.0:
+            if delta > hb:
+                de = delta - hb
+            elif delta < -hb:
+                de = delta + hb
+            else:
+                contact = False
+        if contact:
+            if pw:
+                a = de if de >= 0.0 else -de
+                if a <= d1:
+                    ts = k1 * a
+                elif a <= d2:
+                    ts = t1 + k2 * (a - d1)
+                else:
+                    ts = t2 + k3 * (a - d2)
+                if de < 0.0:
+                    ts = -ts
+            else:
+                ts = k_lin * de
+            tfs = ts + c * dd
+            if hyst:
+                tfs += th
+                dth = kh * (dd - abs(dd) * th / t_hyst)
+            else:
+                dth = 0.0
+        else:
+            tfs = 0.0
+            # unloaded inside the gap: the Dahl element relaxes with the relative motion
+            dth = -kh * abs(dd) * th / t_hyst if hyst else 0.0
+        return tfs, dth, delta, gear
+
+    def rhs(pwg, w_in, tau, phi, w, z, th):
+        """(w_o', z_ob', T_h'); phi_o' = w_o."""
+        tfs, dth, _, _ = flex_general(pwg, w_in, phi, w, th)
+        if lugre_out:
+            tob = sig_ob * z + b_ob * w
+            dz = w - sig_ob * abs(w) * z / f_ob
+        elif smooth_out:
+            tob = f_ob * tanh(w / v_so) + b_ob * w
+            dz = 0.0
+        else:
+            tob = b_ob * w
+            dz = 0.0
+        return (tfs - tob - tau) * j_inv, dz, dth
+
+    def integrate(phi_in, w_in, tau, h, y0, y1, y2, y3):
+        # rate terms fixed over the step: the bound and the kinematic-error frequency (the maximum
+        # below does not depend on the order in which its terms are compared)
+        rate_in = rate0
+        if ke:
+            r = abs(w_in) * ke_order
+            if r > rate_in:
+                rate_in = r
+        aw_in = abs(w_in) * inv_n
+        # RK4 with the sub-step re-sized from the state at every sub-step (rate * dt <= 0.5,
+        # the rule of sada_physics.substeps): the LuGre bristle rate sigma0 |w| / Fc grows with
+        # the speed reached inside the step, so a count fixed at the step start is not enough.
+        s = 0.0
+        dt_max = None
+        while s < h:
+            # fastest eigenvalue magnitude (1/s) at the current output speed
+            rate = rate_in
+            if lugre_out:
+                r = sig_ob * abs(y1) / f_ob
+                if r > rate:
+                    rate = r
+            if hyst:
+                r = kh_over_th * (aw_in + abs(y1))
+                if r > rate:
+                    rate = r
+            if dt_max is None:  # first sub-step: the count from the rate at the step start
+                dt_max = h / substeps(h, rate)
+            dt = 0.5 / rate if rate * dt_max > 0.5 else dt_max
+            if s + dt > h * (1.0 - 1e-12):
+                dt = h - s
+            hd = 0.5 * dt
+            d6 = dt / 6.0
+            p_mid = phi_in + w_in * (s + hd)  # WG angle of the two mid-point stages
+            # stages a, b, c, e; the phi derivative of a stage is its w argument (a0 = y1, b0, c0, e0)
+            a1, a2, a3 = rhs(phi_in + w_in * s, w_in, tau, y0, y1, y2, y3)
+            b0 = y1 + hd * a1
+            b1, b2, b3 = rhs(p_mid, w_in, tau, y0 + hd * y1, b0, y2 + hd * a2, y3 + hd * a3)
+            c0 = y1 + hd * b1
+            c1, c2, c3 = rhs(p_mid, w_in, tau, y0 + hd * b0, c0, y2 + hd * b2, y3 + hd * b3)
+            e0 = y1 + dt * c1
+            e1, e2, e3 = rhs(phi_in + w_in * (s + dt), w_in, tau, y0 + dt * c0, e0, y2 + dt * c2, y3 + dt * c3)
+            y0 += d6 * (y1 + 2.0 * (b0 + c0) + e0)
+            y1 += d6 * (a1 + 2.0 * (b1 + c1) + e1)
+            y2 += d6 * (a2 + 2.0 * (b2 + c2) + e2)
+            y3 += d6 * (a3 + 2.0 * (b3 + c3) + e3)
+            s += dt
+        return y0, y1, y2, y3
+
+    # --- the default configuration: the functions above without their branches ---
+    def flex_default(pwg, w_in, phi, w, th):
+        delta = pwg * inv_n + theta0 - phi
+        return k_lin * delta + c * (w_in * inv_n - w), 0.0, delta, inv_n
+
+    def integrate_default(phi_in, w_in, tau, h, y0, y1, y2, y3):
+        # integrate() with the stage derivatives written out (no call per stage): T_fs = K delta
+        # + c (w_in / N - w), J w' = T_fs - (sigma0 z + b w) - tau, z' = w - sigma0 |w| z / F_o.
+        # T_h (y3) stays 0 without hysteresis.
+        wg = w_in * inv_n
+        rate = rate0
+        r = sig_ob * abs(y1) / f_ob
+        if r > rate:
+            rate = r
+        # substeps(h, rate) is 1 for h rate 2 <= 1 (the usual case): then skip the call
+        dt_max = h if h * rate * 2.0 <= 1.0 else h / substeps(h, rate)
+        s = 0.0
+        while True:
+            dt = 0.5 / rate if rate * dt_max > 0.5 else dt_max
+            if s + dt > h * (1.0 - 1e-12):
+                dt = h - s
+            hd = 0.5 * dt
+            d6 = dt / 6.0
+            tk_mid = (phi_in + w_in * (s + hd)) * inv_n + theta0  # theta_k of the two mid-point stages
+            # stage a at (phi, w, z) = (y0, y1, y2)
+            tfs = k_lin * ((phi_in + w_in * s) * inv_n + theta0 - y0) + c * (wg - y1)
+            a1 = (tfs - (sig_ob * y2 + b_ob * y1) - tau) * j_inv
+            a2 = y1 - sig_ob * abs(y1) * y2 / f_ob
+            # stage b
+            phi = y0 + hd * y1
+            b0 = y1 + hd * a1
+            z = y2 + hd * a2
+            tfs = k_lin * (tk_mid - phi) + c * (wg - b0)
+            b1 = (tfs - (sig_ob * z + b_ob * b0) - tau) * j_inv
+            b2 = b0 - sig_ob * abs(b0) * z / f_ob
+            # stage c
+            phi = y0 + hd * b0
+            c0 = y1 + hd * b1
+            z = y2 + hd * b2
+            tfs = k_lin * (tk_mid - phi) + c * (wg - c0)
+            c1 = (tfs - (sig_ob * z + b_ob * c0) - tau) * j_inv
+            c2 = c0 - sig_ob * abs(c0) * z / f_ob
+            # stage e
+            phi = y0 + dt * c0
+            e0 = y1 + dt * c1
+            z = y2 + dt * c2
+            tfs = k_lin * ((phi_in + w_in * (s + dt)) * inv_n + theta0 - phi) + c * (wg - e0)
+            e1 = (tfs - (sig_ob * z + b_ob * e0) - tau) * j_inv
+            e2 = e0 - sig_ob * abs(e0) * z / f_ob
+            y0 += d6 * (y1 + 2.0 * (b0 + c0) + e0)
+            y1 += d6 * (a1 + 2.0 * (b1 + c1) + e1)
+            y2 += d6 * (a2 + 2.0 * (b2 + c2) + e2)
+            s += dt
+            if not s < h:
+                return y0, y1, y2, y3
+            # rate at the state reached, for the next sub-step
+            rate = rate0
+            r = sig_ob * abs(y1) / f_ob
+            if r > rate:
+                rate = r
+
+    if lugre_out and not (ke or hb > 0.0 or pw or hyst):
+        return flex_default, integrate_default
+    return flex_general, integrate

@@ -24,6 +24,7 @@ from sada_physics import SadaSlave, substeps
 CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 OUT_NAMES = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 SLOTS = 6
+_CH = range(len(CHANNELS))  # channel indices
 
 
 def _inputs_of(channel: str) -> tuple:
@@ -31,6 +32,7 @@ def _inputs_of(channel: str) -> tuple:
 
 
 _GETTERS = tuple(attrgetter(*_inputs_of(ch)) for ch in CHANNELS)
+_ALL_INPUTS = attrgetter(*(name for ch in CHANNELS for name in _inputs_of(ch)))  # channel by channel
 
 
 def _channel_output(index: int, channel: str):
@@ -81,7 +83,22 @@ class InterfaceLoads(SadaSlave):
     Tz = _channel_output(5, "tz")
 
     def _sums(self):
-        return tuple(sum(g(self)) for g in _GETTERS)
+        return tuple([sum(g(self)) for g in _GETTERS])
+
+    def _make_getter(self, names: tuple):
+        if names == OUT_NAMES:  # the master's request: all six outputs, one Python call for get_real
+            return type(self)._outputs
+        return super()._make_getter(names)
+
+    def _outputs(self):
+        """(Fx, Fy, Fz, Tx, Ty, Tz): the six properties above in one call, the same sums."""
+        if self._mount:
+            return self._y
+        (fx1, fx2, fx3, fx4, fx5, fx6, fy1, fy2, fy3, fy4, fy5, fy6, fz1, fz2, fz3, fz4, fz5, fz6,
+         tx1, tx2, tx3, tx4, tx5, tx6, ty1, ty2, ty3, ty4, ty5, ty6, tz1, tz2, tz3, tz4, tz5, tz6) = _ALL_INPUTS(self)
+        return (fx1 + fx2 + fx3 + fx4 + fx5 + fx6, fy1 + fy2 + fy3 + fy4 + fy5 + fy6,
+                fz1 + fz2 + fz3 + fz4 + fz5 + fz6, tx1 + tx2 + tx3 + tx4 + tx5 + tx6,
+                ty1 + ty2 + ty3 + ty4 + ty5 + ty6, tz1 + tz2 + tz3 + tz4 + tz5 + tz6)
 
     def initialize(self):
         if self.mount_frequency < 0.0 or self.mount_damping < 0.0:
@@ -123,13 +140,16 @@ class InterfaceLoads(SadaSlave):
         self._trans = (big[0], big[1], big[2], big[3], bq[0], bq[1])
 
     def advance(self, t, h):
-        if not self._mount:
-            return
+        if self._mount:  # (the mount step in its own method: no closure cells to set up here)
+            self._mount_step(h)
+
+    def _mount_step(self, h):
         if h != self._h:
             self._transition(h)
         a00, a01, a10, a11, b0, b1 = self._trans
         us = self._sums()
         ys = self._y
         vs = self._v
-        self._y = tuple(a00 * y + a01 * v + b0 * u for y, v, u in zip(ys, vs, us, strict=True))
-        self._v = tuple(a10 * y + a11 * v + b1 * u for y, v, u in zip(ys, vs, us, strict=True))
+        # indexed list comprehensions: twice as fast as generators over zip(strict=True)
+        self._y = tuple([a00 * ys[i] + a01 * vs[i] + b0 * us[i] for i in _CH])
+        self._v = tuple([a10 * ys[i] + a11 * vs[i] + b1 * us[i] for i in _CH])

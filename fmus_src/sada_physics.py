@@ -17,10 +17,13 @@ Contents
 - :class:`SplitMix64`: a tiny reproducible random generator whose state is one integer.
 
 State rule: every attribute that changes during a run is a float, int, str or tuple
-(immutable), so a shallow copy of ``__dict__`` is a complete, independent snapshot.
+(immutable), so a shallow copy of ``__dict__`` is a complete, independent snapshot.  What is
+not state lives outside ``__dict__``, in ``__slots__``: the value-reference caches of
+get/set_real here, and a unit's closures built once from its parameters in ``initialize()``.
 """
 
 import math
+from operator import attrgetter
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Initial
@@ -33,6 +36,8 @@ _NOT_STATE = frozenset(
      "version", "copyright", "modelName", "description", "default_experiment", "sada_meta",
      "_real_names"}
 )
+
+_CACHE_MAX = 256  # distinct value-reference tuples cached per instance and direction (get, set)
 
 
 class SadaSlave(Fmi2Slave):
@@ -49,6 +54,9 @@ class SadaSlave(Fmi2Slave):
     and implement ``initialize()`` (called on exit of initialisation mode, computes the
     initial outputs) and ``advance(t, h)`` (one macro step).
     """
+
+    # Per-instance caches of get/set_real, outside __dict__ so that no state snapshot holds them.
+    __slots__ = ("_getters", "_setters")
 
     author = "SADA co-simulation platform"
     license = "Apache-2.0"
@@ -100,6 +108,8 @@ class SadaSlave(Fmi2Slave):
         # Fast value access for get/set: pythonfmu's generic versions build a getter lambda
         # call per variable; the step loop calls these once per unit and step.
         self._real_names = tuple(v.name if isinstance(v, Real) else None for v in self.vars.values())
+        self._getters = {}  # tuple of value references -> callable(self) returning their values
+        self._setters = {}  # tuple of value references -> ((index in values, name), ...)
 
     # --- FMI life cycle -------------------------------------------------------------
     def exit_initialization_mode(self):
@@ -123,22 +133,62 @@ class SadaSlave(Fmi2Slave):
         raise ValueError(f"{self.modelName}: {message}")
 
     # --- fast getReal / setReal -------------------------------------------------------
+    # The master asks every step for the same value references of a unit.  The first call with
+    # a given tuple of references resolves and checks them and caches the result; later calls
+    # are one dict look-up plus C-level attribute access (get) or dict stores (set).
     def _names(self):
         names = self._real_names = tuple(v.name if isinstance(v, Real) else None for v in self.vars.values())
         return names
 
-    def get_real(self, vrs):
-        names = self._real_names
-        try:
-            return [getattr(self, names[vr]) for vr in vrs]
-        except (TypeError, IndexError):  # a variable registered after __init__, or not a Real
-            names = self._names()
+    def _resolve(self, vrs):
+        """Names of the Real variables ``vrs``; None if one is negative, out of range or not a Real."""
+        for names in (self._real_names, None):
+            if names is None:
+                names = self._names()  # a variable registered after __init__?
             try:
-                return [getattr(self, names[vr]) for vr in vrs]
+                out = tuple(names[vr] if vr >= 0 else None for vr in vrs)  # no wrap-around below 0
             except (TypeError, IndexError):
+                continue
+            if None not in out:
+                return out
+        return None
+
+    def _make_getter(self, names: tuple):
+        """callable(self) -> tuple of the values of ``names``.  A unit may override it to serve a
+        request for its whole output vector in one call (outputs computed in properties)."""
+        if len(names) == 1:
+            name = names[0]
+            return lambda obj: (getattr(obj, name),)
+        return attrgetter(*names) if names else (lambda obj: ())
+
+    def get_real(self, vrs):
+        try:
+            getter = self._getters[tuple(vrs)]
+        except KeyError:  # first call with these references
+            names = self._resolve(vrs)
+            if names is None:
                 raise TypeError(f"{self.modelName}: a value reference of {list(vrs)} is not a Real") from None
+            if len(self._getters) >= _CACHE_MAX:
+                self._getters.clear()
+            getter = self._getters[tuple(vrs)] = self._make_getter(names)
+        return [*getter(self)]
 
     def set_real(self, vrs, values):
+        try:
+            pairs = self._setters[tuple(vrs)]
+        except KeyError:  # first call with these references
+            pairs = None
+        if pairs is None or len(values) != len(pairs):
+            self._set_real_checked(vrs, values)
+            return
+        d = self.__dict__  # = setattr: only plain attributes are cached (_set_real_checked)
+        for i, name in pairs:
+            d[name] = values[i]
+
+    def _set_real_checked(self, vrs, values):
+        """set_real with every reference checked (TypeError naming the model for one that is
+        negative, out of range or not a Real; ValueError if the lengths differ); then caches
+        ``vrs`` if all its variables are plain instance attributes (no property or descriptor)."""
         names = self._real_names
         for vr, value in zip(vrs, values, strict=True):
             name = names[vr] if 0 <= vr < len(names) else None
@@ -148,6 +198,12 @@ class SadaSlave(Fmi2Slave):
                     raise TypeError(f"{self.modelName}: value reference {vr} is not a Real")
                 names = self._real_names
             setattr(self, name, value)
+        cls = type(self)
+        resolved = tuple(names[vr] for vr in vrs)
+        if not any(hasattr(type(getattr(cls, n, None)), "__set__") for n in resolved):
+            if len(self._setters) >= _CACHE_MAX:
+                self._setters.clear()
+            self._setters[tuple(vrs)] = tuple(enumerate(resolved))
 
     # --- state capture: the whole __dict__ minus the static tables ------------------
     def _get_fmu_state(self):
@@ -207,6 +263,22 @@ def lugre_step(z: float, v: float, dt: float, f_coulomb: float, f_static: float,
     z_new = z_ss + (z - z_ss) * e
     z_mean = z_ss + (z - z_ss) * (1.0 - e) / x
     return z_new, z_mean
+
+
+def lugre_advance(z: float, v: float, dt: float, g: float, sigma0: float) -> float:
+    """``lugre_step(...)[0]`` for a level ``g = g(v)`` the caller has already computed.
+
+    The same operations as ``lugre_step`` (bit-identical ``z_new``) without the mean deflection
+    and the Stribeck evaluation, for the per-step bristle updates of the units.
+    """
+    if sigma0 <= 0.0 or g <= 0.0:
+        return 0.0
+    a = sigma0 * abs(v) / g
+    x = a * dt
+    if x < 1.0e-9:
+        return z + v * dt
+    z_ss = v / a
+    return z_ss + (z - z_ss) * math.exp(-x)
 
 
 def lugre_rate(z: float, v: float, f_coulomb: float, f_static: float, v_stribeck: float,

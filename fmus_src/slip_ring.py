@@ -10,8 +10,8 @@ the brush friction torque F to the torque the upstream side must deliver:
     dz/dt = w - sigma0 |w| z / coulomb,   sigma0 = coulomb / presliding
 
 z (bristle deflection) is advanced exactly over each macro step at the held velocity
-(``lugre_step``).  n is the brush noise: an Ornstein-Uhlenbeck process (first-order low-pass
-white noise) discretised exactly per macro step,
+(``lugre_step``, as ``lugre_advance``).  n is the brush noise: an Ornstein-Uhlenbeck process
+(first-order low-pass white noise) discretised exactly per macro step,
     n' = a n + sqrt(1 - a^2) noise_rms g,   a = exp(-2 pi noise_bandwidth h),
 g standard normal from SplitMix64 (state on self, so get/set FMU state replays it).
 
@@ -23,7 +23,7 @@ See docs/physics/slip_ring.md.
 
 import math
 
-from sada_physics import SadaSlave, SplitMix64, lugre_step, smooth_friction
+from sada_physics import SadaSlave, SplitMix64, lugre_advance, smooth_friction
 
 _MASK64 = (1 << 64) - 1
 
@@ -54,6 +54,7 @@ class SlipRing(SadaSlave):
         ("friction_torque", "N.m", "Brush friction torque F at the current state (incl. noise)", ()),
         ("housing_tz", "N.m", "Brush reaction torque on the housing about z (step average)", ()),
     )
+    _OUT_NAMES = tuple(name for name, *_ in OUTPUTS)
 
     # --- direct feed-through outputs ------------------------------------------------
     @property
@@ -68,6 +69,16 @@ class SlipRing(SadaSlave):
     def shaft_in_tau(self):
         return self.friction_torque + self.shaft_out_tau
 
+    def _make_getter(self, names: tuple):
+        if names == self._OUT_NAMES:  # the master's request: all outputs, one Python call for get_real
+            return type(self)._outputs
+        return super()._make_getter(names)
+
+    def _outputs(self):
+        """The outputs in table order (the properties above, in one function call)."""
+        f = self.friction_torque
+        return self.shaft_in_phi, self.shaft_in_w, f + self.shaft_out_tau, f, self.housing_tz
+
     # --- life cycle -------------------------------------------------------------------
     def initialize(self):
         if self.coulomb < 0.0 or self.viscous < 0.0 or self.noise_rms < 0.0:
@@ -81,6 +92,8 @@ class SlipRing(SadaSlave):
         if self.friction_model == 1 and self.smooth_velocity <= 0.0:
             self.fail("smooth_velocity must be > 0")
         self._sigma0 = self.coulomb / self.presliding if self.friction_model == 0 else 0.0
+        self._smooth = self.friction_model == 1
+        self._noisy = self.noise_rms > 0.0
         self._lambda = 2.0 * math.pi * self.noise_bandwidth
         self._noise_h = -1.0  # macro step for which _noise_a, _noise_b hold
         self._noise_a = 0.0
@@ -96,7 +109,7 @@ class SlipRing(SadaSlave):
         self.housing_tz = 0.0
 
     def _friction(self, w: float) -> float:
-        if self.friction_model == 1:
+        if self._smooth:
             c = self.coulomb
             f = smooth_friction(w, c, c, 0.0, self.smooth_velocity)
         else:
@@ -107,10 +120,11 @@ class SlipRing(SadaSlave):
         w = self.shaft_in_w
         # torque the upstream body was charged during this step (published at its start)
         self.housing_tz = self.friction_torque
-        if self._sigma0 > 0.0:
-            c = self.coulomb
-            self._z = lugre_step(self._z, w, h, c, c, 0.0, self._sigma0)[0]
-        if self.noise_rms > 0.0:
+        sigma0 = self._sigma0
+        if sigma0 > 0.0:
+            # Fs = Fc: the Stribeck level is the Coulomb level (sada_physics.stribeck_level)
+            self._z = lugre_advance(self._z, w, h, self.coulomb, sigma0)
+        if self._noisy:
             if h != self._noise_h:
                 a = math.exp(-self._lambda * h)
                 self._noise_h = h

@@ -95,10 +95,16 @@ class SolarArray(SadaSlave):
         self._h = -1.0  # macro step for which _inv_d holds
         self._inv_d = 1.0
         self._h_checked = 0.0  # largest macro step checked against the coupling rule
+        # root-angle prediction horizon p (macro steps) and m r of the cross loads, fixed for the run
+        self._pred = (self.root_prediction - self.input_time_reference if self.root_prediction > 0.0
+                      else 0.0)
+        self._mr = self.mass * self.cog_radial_offset
         self._phi = self.shaft_in_phi + self.initial_modal_deflection
         self._w = self.shaft_in_w
         self._tau = self._k * (self.shaft_in_phi - self._phi) + self._c * (self.shaft_in_w - self._w)
-        self._publish()
+        self.housing_fz = 0.0  # no axial acceleration
+        self.housing_tz = 0.0  # the z moment goes through the shaft
+        self._publish(self._tau, self._phi, self._w)
 
     def _check_coupling(self, h):
         self._h_checked = h
@@ -121,21 +127,18 @@ class SolarArray(SadaSlave):
         w0 = self._w
         w1 = w0 + tau * h * self._inv_j
         self._w = w1
-        self._phi += 0.5 * h * (w0 + w1)
+        self._phi = phi = self._phi + 0.5 * h * (w0 + w1)
         w_r = self.shaft_in_w
-        pred = self.root_prediction - self.input_time_reference if self.root_prediction > 0.0 else 0.0
-        dq = self.shaft_in_phi + pred * h * w_r - (self._phi + 0.5 * h * w1)
-        self._tau = (self._k * dq + self._c * (w_r - w1)) * self._inv_d
-        self._publish()
+        dq = self.shaft_in_phi + self._pred * h * w_r - (phi + 0.5 * h * w1)
+        self._tau = tau = (self._k * dq + self._c * (w_r - w1)) * self._inv_d
+        self._publish(tau, phi, w1)
 
-    def _publish(self):
-        tau = self._tau
-        phi = self._phi
-        w = self._w
+    def _publish(self, tau, phi, w):
+        """Outputs for the root torque ``tau`` and the modal state ``phi``, ``w``."""
         alpha = tau * self._inv_j
         cp = math.cos(phi)
         sp = math.sin(phi)
-        mr = self.mass * self.cog_radial_offset
+        mr = self._mr
         w2 = w * w
         fx = mr * (w2 * cp + alpha * sp)   # -m a_cog,x
         fy = mr * (w2 * sp - alpha * cp)   # -m a_cog,y
@@ -143,10 +146,8 @@ class SolarArray(SadaSlave):
         self.shaft_in_tau = tau
         self.housing_fx = fx
         self.housing_fy = fy
-        self.housing_fz = 0.0
         self.housing_tx = -a * fy
         self.housing_ty = a * fx
-        self.housing_tz = 0.0
         self.modal_angle = phi
         self.modal_speed = w
         self.angular_momentum = self.inertia * w
