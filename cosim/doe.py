@@ -12,13 +12,17 @@ with levels, a range, or a distribution) and a design:
 
 Execution: one task per run on a pool of long-lived worker processes started with the ``spawn``
 method (pythonfmu FMUs embed interpreter state: never fork a process that has loaded one), or
-on a dask.distributed cluster (``scheduler = "tcp://HOST:PORT"``).  Each worker extracts and
-instantiates its own FMUs.  A worker that dies (segfault in a unit's native code, ``os._exit``)
-is detected by its process sentinel: its run is recorded as failed with the signal, the worker is
-replaced and the sweep goes on.  Every finished run is written at once (``DIR/runs/NNNN/`` with
-``params.json``, ``report.json``, ``spectra.npz``, then ``status.json`` last) and ``summary.csv``
-is rewritten, so an interrupted sweep loses nothing and ``resume`` skips every run that has a
-``status.json``.  Runs are deterministic, so the pool and dask give identical tables.
+on a dask.distributed cluster (``scheduler = "tcp://HOST:PORT"``).  The pool is started before
+the sweep is planned, and each worker imports what a run needs while the parent plans, so the
+start-up of the workers overlaps the planning.  Each worker instantiates its own FMUs; it checks
+and extracts every FMU archive once and gives each run a fresh copy of that extraction.  A worker
+that returns a result gets its next run before the parent writes the result.  A worker that dies
+(segfault in a unit's native code, ``os._exit``) is detected by its process sentinel: its run is
+recorded as failed with the signal, the worker is replaced and the sweep goes on.  Every finished
+run is written at once (``DIR/runs/NNNN/`` with ``params.json``, ``report.json``, ``spectra.npz``,
+then ``status.json`` last) and ``summary.csv`` is rewritten, so an interrupted sweep loses nothing
+and ``resume`` skips every run that has a ``status.json``.  Runs are deterministic, so the pool
+and dask give identical tables.
 
 At the end: ``summary.csv`` (one row per run), ``sensitivity.json`` (standardized regression
 coefficients and main effects of every factor on every band level), ``summary.json`` and
@@ -61,7 +65,7 @@ EXECUTION_KEYS = {"workers", "timeout"}
 DISTRIBUTIONS = ("uniform", "normal", "loguniform")
 METRICS = ("peak", "rms")
 SPREAD_RE = re.compile(r"#.*?\bspread\s+([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)")
-CRASH_ENV = "COSIM_DOE_TEST_CRASH"  # test hook: "RUN[:segv|exit|raise],..." makes those runs die
+CRASH_ENV = "COSIM_DOE_TEST_CRASH"  # test hook: "RUN[:segv|exit|raise|hang],..." makes those runs die
 
 
 # --------------------------------------------------------------------------------------------
@@ -619,6 +623,8 @@ def _test_hook(run_id: int) -> None:
                 time.sleep(5)
             elif mode == "exit":
                 os._exit(3)
+            elif mode == "hang":
+                time.sleep(3600)
             else:
                 raise RuntimeError(f"test hook: run {run_id} fails on purpose")
 
@@ -717,14 +723,85 @@ def _crashed(task: dict, exitcode) -> dict:
 # --------------------------------------------------------------------------------------------
 # Executors
 # --------------------------------------------------------------------------------------------
-def _worker_main(conn) -> None:
-    """Worker process: receive a task, run it, send the result; None ends the loop."""
+# Modules a run imports lazily: a worker imports them while the parent plans the sweep, so its
+# first run does not pay for them (scipy.signal alone is about half a second).  Not pythonfmu:
+# the FMUs import their own bundled copy from their resources folder.
+WARM_MODULES = ("cosim.master", "cosim.motorization", "cosim.analysis", "cosim.report", "cosim.records",
+                "fmpy.fmi2", "fmpy.fmi3", "fmpy.validation", "lxml.etree", "scipy.integrate", "xml.dom.minidom")
+
+
+def _warm_up() -> None:
+    import importlib
+
+    for name in WARM_MODULES:
+        try:
+            importlib.import_module(name)
+        except Exception:  # an optional module missing here fails the run that needs it, as before
+            pass
+
+
+class _ExtractionCache:
+    """Per worker process: every FMU archive is checked and extracted once (keyed by the SHA-256 of
+    its bytes); each run gets a fresh private copy of that extraction.
+
+    Installed in place of :func:`cosim.fmu_archive.safe_extract` as :mod:`cosim.units` uses it, in the
+    pool's worker processes only.  A run still gets its own folder (new path: the FMU's shared library
+    is loaded afresh, and what an FMU writes into its folder is gone after the run, as before); only
+    the zip checks and the decompression are done once.  The pristine extraction is made from the
+    very bytes that were hashed.  Everything lives under ``root`` (one folder per sweep, removed by
+    the parent at the end, also what a crashed worker leaves behind).
+    """
+
+    def __init__(self, root: Path, extract):
+        self.root = Path(root) / f"w{os.getpid()}"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._extract = extract  # the real safe_extract
+        self._pristine: dict[str, Path] = {}
+
+    def __call__(self, fmu) -> Path:
+        import shutil
+        import tempfile
+
+        fmu = Path(fmu)
+        try:
+            data = fmu.read_bytes()
+        except OSError:
+            return self._extract(fmu)  # names the problem as safe_extract does
+        sha = hashlib.sha256(data).hexdigest()
+        src = self._pristine.get(sha)
+        if src is None or not src.is_dir():
+            copy_path = self.root / f"{sha[:32]}.fmu"
+            copy_path.write_bytes(data)
+            try:
+                tmp = self._extract(copy_path)
+            except InputError:  # report it against the scenario's file, not the private copy
+                return self._extract(fmu)
+            finally:
+                copy_path.unlink(missing_ok=True)
+            src = self.root / sha[:32]
+            shutil.rmtree(src, ignore_errors=True)
+            shutil.move(tmp, src)
+            self._pristine[sha] = src
+        target = Path(tempfile.mkdtemp(prefix="cosim_fmu_", dir=self.root))
+        try:
+            shutil.copytree(src, target, symlinks=False, dirs_exist_ok=True)
+        except BaseException:
+            shutil.rmtree(target, ignore_errors=True)
+            raise
+        return target
+
+
+def _worker_main(conn, cache_root: str | None = None) -> None:
+    """Worker process: warm up, then receive a task, run it, send the result; None ends the loop."""
     try:
         os.setsid()  # own session: a Ctrl-C at the terminal stops the sweep, not the run in flight
     except OSError:
         pass
-    import cosim.master  # noqa: F401  (import once, before the first task)
+    _warm_up()
+    if cache_root:
+        from . import units
 
+        units.safe_extract = _ExtractionCache(Path(cache_root), units.safe_extract)
     while True:
         try:
             task = conn.recv()
@@ -744,16 +821,26 @@ def _worker_main(conn) -> None:
 
 
 class _Worker:
-    def __init__(self, ctx):
+    def __init__(self, ctx, cache_root: str | None = None):
         self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="cosim-doe-worker")
+        self.proc = ctx.Process(target=_worker_main, args=(child, cache_root), daemon=True,
+                                name="cosim-doe-worker")
         self.proc.start()
         child.close()
         self.task = None
         self.started = 0.0
+        self.used = False  # has received a task (an unused worker may still be importing: killed at once)
+
+    def send(self, task: dict) -> None:
+        self.conn.send(task)
+        self.task, self.started, self.used = task, time.monotonic(), True
 
     def stop(self, kill: bool = False) -> None:
-        if kill:
+        self.request_stop(kill)
+        self.join()
+
+    def request_stop(self, kill: bool = False) -> None:
+        if kill or not self.used:
             if self.proc.is_alive():
                 self.proc.kill()
         else:
@@ -761,6 +848,8 @@ class _Worker:
                 self.conn.send(None)
             except (OSError, BrokenPipeError):
                 pass
+
+    def join(self) -> None:
         self.proc.join(timeout=5)
         if self.proc.is_alive():
             self.proc.kill()
@@ -768,36 +857,65 @@ class _Worker:
         self.conn.close()
 
 
-def run_local(tasks: list[dict], workers: int, on_result, timeout: float | None = None) -> None:
-    """Run ``tasks`` on ``workers`` spawned processes, one run per task; ``on_result(result)`` as each ends.
+class _Pool:
+    """``n`` spawned worker processes; started as soon as the pool is made (the parent plans the
+    sweep meanwhile), run with :meth:`run`, ended with :meth:`close`."""
 
-    A worker that dies mid-run yields a failed result for that run and is replaced; a run longer
-    than ``timeout`` seconds is killed and failed.
-    """
-    from multiprocessing.connection import wait
+    def __init__(self, n: int, cache: bool = True):
+        import tempfile
 
-    if workers <= 0:  # in this process: no isolation (debugging)
-        for t in tasks:
-            on_result(execute_run(t))
-        return
-    ctx = multiprocessing.get_context("spawn")
-    pending = list(reversed(tasks))
-    pool = [_Worker(ctx) for _ in range(min(workers, len(tasks)))]
-    try:
-        while pending or any(w.task is not None for w in pool):
-            for i, w in enumerate(pool):
-                if w.task is None and pending:
-                    t = pending.pop()
-                    try:
-                        w.conn.send(t)
-                    except (OSError, BrokenPipeError):  # died while idle: replace, retry the task
-                        w.stop(kill=True)
-                        pool[i] = w = _Worker(ctx)
-                        w.conn.send(t)
-                    w.task, w.started = t, time.monotonic()
-            busy = [w for w in pool if w.task is not None]
-            wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=1.0)
-            for i, w in enumerate(pool):
+        self.ctx = multiprocessing.get_context("spawn")
+        self.cache_root = tempfile.mkdtemp(prefix="cosim_doe_fmus_") if cache else None
+        self.workers: list[_Worker] = []
+        try:
+            for _ in range(max(0, n)):
+                self.workers.append(_Worker(self.ctx, self.cache_root))
+        except BaseException:
+            self.close()
+            raise
+
+    def _replace(self, i: int) -> _Worker:
+        self.workers[i].stop(kill=True)
+        self.workers[i] = _Worker(self.ctx, self.cache_root)
+        return self.workers[i]
+
+    def _dispatch(self, i: int, pending) -> None:
+        if not pending:
+            return
+        t = pending.popleft()
+        try:
+            self.workers[i].send(t)
+        except (OSError, BrokenPipeError):  # died while idle: replace, retry the task
+            self._replace(i).send(t)
+
+    def run(self, tasks: list[dict], on_result, timeout: float | None = None) -> None:
+        """Run ``tasks`` (in order; one run per task) and call ``on_result(result)`` as each ends.
+
+        A worker that dies mid-run yields a failed result for that run and is replaced; a run longer
+        than ``timeout`` seconds is killed and failed.  A worker that returns a result gets its next
+        task before the parent writes the result, so it never waits for the parent.
+        """
+        from collections import deque
+        from multiprocessing.connection import wait
+
+        pending = deque(tasks)
+        while len(self.workers) > len(pending):  # more workers than runs: drop the spares
+            self.workers.pop().stop()
+        if not pending:
+            return
+        if not self.workers:
+            self.workers.append(_Worker(self.ctx, self.cache_root))
+        for i in range(len(self.workers)):
+            self._dispatch(i, pending)
+        while any(w.task is not None for w in self.workers):
+            busy = [w for w in self.workers if w.task is not None]
+            wait_s = 1.0
+            if timeout:
+                now = time.monotonic()
+                wait_s = min(wait_s, max(0.0, min(w.started + timeout - now for w in busy)) + 0.01)
+            wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=wait_s)
+            done = []
+            for i, w in enumerate(self.workers):
                 if w.task is None:
                     continue
                 result = None
@@ -808,26 +926,60 @@ def run_local(tasks: list[dict], workers: int, on_result, timeout: float | None 
                         result = None
                 if result is not None:
                     w.task = None
-                    on_result(result)
+                    self._dispatch(i, pending)
+                    done.append(result)
                     continue
                 if not w.proc.is_alive():
                     w.proc.join()
                     task, code = w.task, w.proc.exitcode
                     w.task = None
-                    w.stop(kill=True)
-                    pool[i] = _Worker(ctx)
-                    on_result(_crashed(task, code))
+                    self._replace(i)
+                    self._dispatch(i, pending)
+                    done.append(_crashed(task, code))
                 elif timeout and time.monotonic() - w.started > timeout:
                     task = w.task
                     w.task = None
-                    w.stop(kill=True)
-                    pool[i] = _Worker(ctx)
+                    self._replace(i)
+                    self._dispatch(i, pending)
                     res = _crashed(task, None)
                     res["error"] = f"timed out after {timeout:g} s (worker killed)"
-                    on_result(res)
+                    done.append(res)
+            for res in done:
+                on_result(res)
+
+    def close(self) -> None:
+        """Stop every worker (a busy one is killed) and remove the extraction cache."""
+        import shutil
+
+        workers, self.workers = self.workers, []
+        for w in workers:
+            w.request_stop(kill=w.task is not None)
+        for w in workers:
+            w.join()
+        if self.cache_root:
+            shutil.rmtree(self.cache_root, ignore_errors=True)
+            self.cache_root = None
+
+
+def run_local(tasks: list[dict], workers: int, on_result, timeout: float | None = None,
+              pool: _Pool | None = None) -> None:
+    """Run ``tasks`` on ``workers`` spawned processes, one run per task; ``on_result(result)`` as each ends.
+
+    A worker that dies mid-run yields a failed result for that run and is replaced; a run longer
+    than ``timeout`` seconds is killed and failed.  ``pool``: workers started earlier (left open).
+    """
+    if workers <= 0:  # in this process: no isolation (debugging)
+        for t in tasks:
+            on_result(execute_run(t))
+        return
+    own = pool is None
+    if own:
+        pool = _Pool(min(workers, len(tasks)))
+    try:
+        pool.run(tasks, on_result, timeout)
     finally:
-        for w in pool:
-            w.stop(kill=w.task is not None)
+        if own:
+            pool.close()
 
 
 @dataclass
@@ -1330,7 +1482,40 @@ def run_doe(doe: str | Path, out_dir: str | Path, workers: int | None = None, sc
             timeout: float | None = None) -> DoeOutcome:
     """Run the DoE file ``doe`` into ``out_dir`` (see the module docstring)."""
     t0 = time.perf_counter()
-    plan = plan_doe(doe, fmu_dir, overrides)
+    pool = None
+    if not scheduler:
+        workers, pool = _start_pool(doe, workers)
+    try:
+        plan = plan_doe(doe, fmu_dir, overrides)
+        return _run_planned(plan, out_dir, t0, workers, scheduler, resume, retry_failed, progress, figures,
+                            timeout, pool)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _start_pool(doe, workers: int | None) -> tuple[int | None, _Pool | None]:
+    """Start the local pool before the sweep is planned: the workers' start-up (interpreter, imports)
+    overlaps the parent's planning.  Returns the worker count (``[execution] workers`` or the CPU
+    count when not given) and the pool (None for ``workers = 0`` or a DoE file that does not load:
+    :func:`plan_doe` then reports the problem)."""
+    try:
+        spec = load_doe(doe)
+    except InputError:
+        return workers, None
+    if workers is None:
+        workers = int(spec.execution.get("workers", os.cpu_count() or 2))
+    if workers <= 0:
+        return workers, None
+    try:
+        n_runs = math.prod(len(factor_levels(f)) for f in spec.factors) if spec.design == "full_factorial" \
+            else int(spec.n)
+    except Exception:  # plan_doe names the problem
+        return workers, None
+    return workers, _Pool(min(workers, n_runs))
+
+
+def _run_planned(plan, out_dir, t0, workers, scheduler, resume, retry_failed, progress, figures, timeout, pool):
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out} is not a folder")
@@ -1352,7 +1537,7 @@ def run_doe(doe: str | Path, out_dir: str | Path, workers: int | None = None, sc
         elif (out / "runs").is_dir() and any((out / "runs").iterdir()):
             raise InputError(f"{out}/runs is not empty and has no design.json: choose another folder")
         return _sweep(plan, out, design_path, t0, workers, scheduler, resume, retry_failed, progress, figures,
-                      timeout)
+                      timeout, pool)
     finally:
         lock.close()
 
@@ -1372,7 +1557,8 @@ def _lock(out: Path):
     return fh
 
 
-def _sweep(plan, out, design_path, t0, workers, scheduler, resume, retry_failed, progress, figures, timeout):
+def _sweep(plan, out, design_path, t0, workers, scheduler, resume, retry_failed, progress, figures, timeout,
+           pool=None):
     if not design_path.exists():
         _write_json(design_path, {
             "doe": str(plan.spec.path), "title": plan.spec.title, "scenario": str(plan.scenario.path),
@@ -1425,10 +1611,12 @@ def _sweep(plan, out, design_path, t0, workers, scheduler, resume, retry_failed,
         if scheduler:
             run_dask(tasks, scheduler, on_result, tag=plan.digest[:12])
         else:
-            run_local(tasks, workers, on_result, timeout)
+            run_local(tasks, workers, on_result, timeout, pool=pool)
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        if pool is not None:  # before the summary and figures: no worker left running
+            pool.close()
         if bar is not None:
             bar.close()
     cols, rows = summary_rows(plan, results)

@@ -6,7 +6,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import shutil
+import tempfile
 import textwrap
 from pathlib import Path
 
@@ -368,6 +370,70 @@ def test_crashed_worker_and_failing_unit_do_not_lose_the_sweep(tmp_path, all_fmu
                   fmu_dir=all_fmus)
     assert res.ran == [1, 2]
     assert [r["status"] for r in read_summary(out)] == ["ok", "ok", "failed", "ok"]
+
+
+def test_timed_out_and_crashed_runs_leave_nothing_behind(tmp_path, all_fmus, monkeypatch):
+    # A run that hangs is killed at the timeout and its worker replaced; a worker that dies after a
+    # run has been extracted and run leaves its FMU folders in the sweep's private folder, which goes.
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp))  # the workers' temporary folders
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))  # and the parent's
+    doe = write_doe(tmp_path, SMALL.replace("[1, 8, 64]", "[1, 2, 4, 8, 16]"))
+    monkeypatch.setenv("COSIM_DOE_TEST_CRASH", "1:hang,3:segv")
+    res = run_doe(doe, tmp_path / "out", workers=2, timeout=6.0, progress=False, figures=False, fmu_dir=all_fmus)
+    rows = read_summary(tmp_path / "out")
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed", "ok"]
+    assert "timed out after 6 s" in rows[1]["error"] and "SIGSEGV" in rows[3]["error"]
+    assert res.ok == 3 and res.ran == [0, 1, 2, 3, 4]
+    assert list(tmp.iterdir()) == []
+
+
+def test_worker_extraction_cache_gives_every_run_a_fresh_copy(tmp_path, build_fmu):
+    from cosim import fmu_archive
+    from cosim.doe import _ExtractionCache
+
+    calls = []
+
+    def extract(path):
+        calls.append(path)
+        return fmu_archive.safe_extract(path)
+
+    def files(d: Path) -> dict:
+        return {str(p.relative_to(d)): (p.read_bytes(), p.stat().st_mode & 0o777) for p in d.rglob("*")
+                if p.is_file()}
+
+    fmu = tmp_path / "unit.fmu"
+    shutil.copy(build_fmu("SlipRing"), fmu)
+    cache = _ExtractionCache(tmp_path / "cache", extract)
+    a, b = cache(fmu), cache(fmu)
+    assert len(calls) == 1 and a != b  # checked and extracted once, one folder per run
+    ref = fmu_archive.safe_extract(fmu)
+    assert files(a) == files(b) == files(ref)  # same bytes and modes as a fresh extraction
+    # what a run writes into its folder does not reach the next run
+    (a / "modelDescription.xml").write_text("changed")
+    (a / "resources" / "extra.txt").write_text("left by a run")
+    shutil.rmtree(b)  # Unit.free removes its folder
+    assert files(cache(fmu)) == files(ref)
+    # other bytes at the same path are extracted again
+    shutil.copy(build_fmu("HarmonicDrive"), fmu)
+    c = cache(fmu)
+    assert len(calls) == 2 and files(c)["modelDescription.xml"] != files(ref)["modelDescription.xml"]
+    # a bad archive is reported against the scenario's file, as safe_extract does
+    fmu.write_bytes(b"not a zip")
+    with pytest.raises(InputError, match=re.escape(f"{fmu}: not an FMU")):
+        cache(fmu)
+    shutil.rmtree(ref)
+
+
+def test_a_sweep_that_fails_to_plan_leaves_no_worker(tmp_path, all_fmus):
+    import multiprocessing
+
+    before = set(multiprocessing.active_children())
+    bad = write_doe(tmp_path, SMALL.replace('"sade.microsteps"', '"sade.microstep"'))
+    with pytest.raises(InputError, match="microsteps"):  # the pool was started while planning
+        run_doe(bad, tmp_path / "bad", workers=2, progress=False, figures=False, fmu_dir=all_fmus)
+    assert set(multiprocessing.active_children()) <= before
 
 
 def test_dask_local_cluster_gives_the_process_pool_table(small_sweep, tmp_path, all_fmus):

@@ -1,0 +1,173 @@
+#!/usr/bin/env python3
+"""DoE throughput on 1 and 2 worker processes, side by side (run on demand, not in the test suite).
+
+    python benchmarks/doe_throughput.py [--runs 16] [--stop 1.5] [--reps 3] [--short]
+
+The sweep is the LHS example (scenarios/doe/lhs_example.toml: breadboard, four factors) with
+``n = RUNS`` runs of ``STOP`` simulated seconds each: engineers sweep hundreds of runs of seconds
+each, so the default (16 runs of 1.5 s, about 1.4 s of wall time per run on this machine) is long
+enough that the per-sweep start-up is not the whole story, and short enough to repeat.  ``--short``
+adds the figure for the historical 8 runs of 0.5 s, where the start-up weighs most.
+
+Each repetition runs the full ``cosim.doe.run_doe`` (plan, pool start-up, runs, writing every run,
+summary, sensitivity; no figures) on 1 and on 2 workers, alternating which goes first; the table
+gives medians.  ``run`` is the median wall time of one run inside its worker (status.json), and
+``overhead`` the sweep's wall time minus the sum of its runs' times divided by the number of
+workers: the start-up (pool, imports, planning), the parent's writing and an unbalanced tail.
+``speedup_2_over_1`` is the ratio of the median throughputs.  ``cpu_ceiling_2_over_1`` is what two
+processes of a pure CPU loop get over one, measured before each repetition: on a shared 2-core
+machine that is the best any sweep can do at that moment (2.0 when the machine is idle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DOE = ROOT / "scenarios" / "doe" / "lhs_example.toml"
+UNITS = ("Sade", "StepperMotor", "HarmonicDrive", "SlipRing", "SolarArray", "InterfaceLoads")
+if str(ROOT) not in sys.path:  # this tree's cosim (workers inherit sys.path)
+    sys.path.insert(0, str(ROOT))
+
+
+def ensure_fmus() -> None:
+    if not all((ROOT / "build" / "fmus" / f"{n}.fmu").is_file() for n in UNITS):
+        subprocess.run([sys.executable, str(ROOT / "build_fmus.py")], check=True)
+
+
+def _doe_file(folder: Path, runs: int) -> Path:
+    """The LHS example with ``n = runs`` and an absolute scenario path."""
+    text = DOE.read_text()
+    text = re.sub(r"(?m)^n\s*=\s*\d+", f"n = {int(runs)}", text, count=1)
+    text = re.sub(r'(?m)^scenario\s*=\s*"([^"]+)"', lambda m: f'scenario = "{(DOE.parent / m.group(1)).resolve()}"',
+                  text, count=1)
+    path = folder / "lhs_throughput.toml"
+    path.write_text(text)
+    return path
+
+
+def _sweep(doe: Path, folder: Path, workers: int, stop: float) -> dict:
+    from cosim.doe import run_doe
+
+    out = folder / f"w{workers}"
+    t0 = time.perf_counter()
+    res = run_doe(doe, out, workers=workers, progress=False, figures=False, overrides={"experiment.stop": stop})
+    wall = time.perf_counter() - t0
+    if res.failed:
+        raise RuntimeError(f"{res.failed} run(s) failed in the benchmark sweep ({out})")
+    per_run = [json.loads((out / "runs" / f"{i:04d}" / "status.json").read_text())["wall_time_s"]
+               for i in range(res.n_runs)]
+    # what is not running a simulation: start-up, the parent's planning and writing, an unbalanced tail
+    overhead = wall - sum(per_run) / workers
+    return {"wall_s": wall, "runs": res.n_runs, "run_s": statistics.median(per_run), "overhead_s": overhead}
+
+
+def _burn(seconds: float) -> float:
+    """A pure-Python CPU loop of about ``seconds`` on an idle core; returns its wall time."""
+    t0 = time.perf_counter()
+    n = int(seconds * 6e6)
+    s = 0
+    for i in range(n):
+        s += i & 7
+    return time.perf_counter() - t0
+
+
+def cpu_ceiling(seconds: float = 0.3) -> float:
+    """Throughput of two concurrent CPU loops over one, right now (2.0 on an idle 2-core machine)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        pool.map(_burn, [0.01, 0.01], chunksize=1)  # both started
+        one = pool.apply(_burn, (seconds,))
+        two = max(pool.map(_burn, [seconds, seconds], chunksize=1))
+    return 2.0 * one / two
+
+
+def doe_throughput(stop: float, runs: int, reps: int = 1, ceiling: bool = True) -> dict:
+    """The LHS example with ``runs`` runs of ``stop`` simulated seconds on 1 and 2 worker processes.
+
+    Returns ``{"workers_1": {"wall_s", "runs", "runs_per_s", ...}, "workers_2": {...},
+    "speedup_2_over_1", "parallel_efficiency", ...}`` (medians over ``reps`` alternating repetitions).
+    """
+    ensure_fmus()
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    run_s: dict[int, list[float]] = {1: [], 2: []}
+    overhead: dict[int, list[float]] = {1: [], 2: []}
+    ceilings = []
+    load = [os.getloadavg()[0]]
+    with tempfile.TemporaryDirectory(prefix="cosim_doe_bench_") as tmp:
+        folder = Path(tmp)
+        doe = _doe_file(folder, runs)
+        for rep in range(max(1, reps)):
+            if ceiling:
+                ceilings.append(cpu_ceiling())
+            for w in ((1, 2) if rep % 2 == 0 else (2, 1)):  # alternate which goes first
+                r = _sweep(doe, folder / f"rep{rep}", w, stop)
+                walls[w].append(r["wall_s"])
+                run_s[w].append(r["run_s"])
+                overhead[w].append(r["overhead_s"])
+            load.append(os.getloadavg()[0])
+    out: dict = {"doe": str(DOE.relative_to(ROOT)), "simulated_s": stop, "runs": runs, "reps": max(1, reps)}
+    for w in (1, 2):
+        wall = statistics.median(walls[w])
+        out[f"workers_{w}"] = {"wall_s": wall, "runs": runs, "runs_per_s": runs / wall, "walls_s": walls[w],
+                               "median_run_s": statistics.median(run_s[w]),
+                               "overhead_s": statistics.median(overhead[w])}
+    out["speedup_2_over_1"] = out["workers_2"]["runs_per_s"] / out["workers_1"]["runs_per_s"]
+    out["parallel_efficiency"] = out["speedup_2_over_1"] / 2
+    out["speedup_per_rep"] = [a / b for a, b in zip(walls[1], walls[2], strict=True)]
+    if ceilings:
+        out["cpu_ceiling_2_over_1"] = statistics.median(ceilings)
+        out["cpu_ceiling_per_rep"] = ceilings
+    out["load_average_1min"] = load
+    return out
+
+
+def _table(results: list[dict]) -> str:
+    head = (f"{'sweep':<18}{'workers':>8}{'wall [s]':>10}{'runs/s':>9}{'run [s]':>9}{'overhead [s]':>14}"
+            f"{'speed-up':>10}{'CPU ceiling':>13}")
+    lines = [head, "-" * len(head)]
+    for r in results:
+        name = f"{r['runs']} x {r['simulated_s']:g} s"
+        for w in (1, 2):
+            d = r[f"workers_{w}"]
+            extra = (f"{r['speedup_2_over_1']:>10.2f}" + (f"{r['cpu_ceiling_2_over_1']:>13.2f}"
+                                                          if "cpu_ceiling_2_over_1" in r else "")) if w == 2 else ""
+            lines.append(f"{name if w == 1 else '':<18}{w:>8}{d['wall_s']:>10.2f}{d['runs_per_s']:>9.3f}"
+                         f"{d['median_run_s']:>9.3f}{d['overhead_s']:>14.2f}{extra}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=16, help="runs per sweep (default 16)")
+    ap.add_argument("--stop", type=float, default=1.5, help="simulated seconds per run (default 1.5)")
+    ap.add_argument("--reps", type=int, default=3, help="alternating repetitions, median reported (default 3)")
+    ap.add_argument("--short", action="store_true", help="also the 8 runs of 0.5 s of the quick benchmark")
+    ap.add_argument("--json", type=Path, help="write the results there")
+    args = ap.parse_args()
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+    results = [doe_throughput(args.stop, args.runs, args.reps)]
+    if args.short:
+        results.append(doe_throughput(0.5, 8, args.reps))
+    print(_table(results))
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    for r in results:
+        print(json.dumps(r))
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
