@@ -5,13 +5,16 @@
 
 Prints a table and writes benchmarks/results.json:
 
-- cost of one macro step of the flight and breadboard scenarios, split into time inside FMU
-  calls (set, doStep, get) and master overhead, next to the *floor*: a loop that makes the
-  same FMI calls on the same instances with nothing else, measured in the same run;
-- the per-call cost of each unit's doStep (which unit dominates);
+- cost of one macro step of the flight and breadboard scenarios (full master run: recording and
+  bond monitor on) next to the *floor*: the run's exact FMI calls (captured, then replayed on the
+  same instances from the same start state, with nothing else; the replay must end with
+  bit-identical outputs), made from C (the floor of the native loop) and through ctypes (the
+  floor of the Python loop); master overhead = (step - floor) / step;
+- the per-call cost of each unit's set / doStep / get in the replay (which unit dominates);
 - real-time factor of the SEPTA24 64-microstep flight scenario at a 1e-4 s macro step;
 - our master against the Ecos engine on the same SSP (when ecospy and cosim.ssp are available);
-- DoE throughput on 1 and 2 worker processes (parallel efficiency).
+- DoE throughput on 1 and 2 worker processes (benchmarks/doe_throughput.py), for runs of
+  seconds and for short runs.
 
 Runs alternate and the median of several repetitions is reported: these machines are noisy.
 """
@@ -215,27 +218,6 @@ def ecos_ratio(stop: float, reps: int) -> dict | None:
     return compare(stop, reps)
 
 
-def doe_throughput(stop: float) -> dict:
-    """The LHS example DoE (8 runs) on 1 and 2 worker processes: runs per second."""
-    import tempfile
-
-    from cosim.doe import run_doe
-
-    out = {}
-    doe = ROOT / "scenarios" / "doe" / "lhs_example.toml"
-    for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            res = run_doe(doe, Path(tmp) / "doe", workers=workers, progress=False, figures=False,
-                          overrides={"experiment.stop": stop})
-            wall = time.perf_counter() - t0
-        n = len(getattr(res, "rows", None) or []) or 8
-        out[f"workers_{workers}"] = {"wall_s": wall, "runs": n, "runs_per_s": n / wall}
-    out["speedup_2_over_1"] = out["workers_2"]["runs_per_s"] / out["workers_1"]["runs_per_s"]
-    out["parallel_efficiency"] = out["speedup_2_over_1"] / 2
-    return out
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions and shorter runs")
@@ -279,7 +261,11 @@ def main() -> int:
                   "floors_c_us": c_floors[k], "per_unit_us": per_unit}
         rows.append((k, step_us, floor_c, floor_ct, overhead / step_us, stop / wall, loops[k]))
     out["ecos"] = ecos_ratio(stop, reps)
-    out["doe"] = doe_throughput(0.5 if args.quick else 1.0)
+    from doe_throughput import doe_throughput
+
+    # representative sweeps (runs of seconds), and the short runs where the start-up weighs most
+    out["doe"] = doe_throughput(1.5, 16, reps=1 if args.quick else 3)
+    out["doe_short_runs"] = doe_throughput(0.5, 8, reps=1 if args.quick else 3)
     out["machine"]["load_average_1min_end"] = _load()
     print(f"{'scenario':<12}{'loop':>8}{'step [us]':>11}{'floor C':>10}{'floor ctypes':>14}{'overhead':>10}"
           f"{'x real time':>13}")
@@ -291,7 +277,7 @@ def main() -> int:
     print("\nper-unit cost in the flight scenario [us per macro step, replayed calls]: set / doStep / get")
     for n, d in out["flight"]["per_unit_us"].items():
         print(f"  {n:<14}{d['set']:>7.1f}{d['doStep']:>8.1f}{d['get']:>7.1f}")
-    for key in ("ecos", "doe"):
+    for key in ("ecos", "doe", "doe_short_runs"):
         print(f"\n{key}: {json.dumps(out[key])}")
     (ROOT / "benchmarks" / "results.json").write_text(json.dumps(out, indent=2))
     print(f"\nwritten {ROOT / 'benchmarks' / 'results.json'}")
