@@ -33,8 +33,10 @@ def _ecos(ssp: Path, stop: float, h: float) -> float:
     try:
         sim.init(parameter_set=PARAMETER_SET)
         t0 = time.perf_counter()
-        sim.step(int(round(stop / h)))
+        reached = sim.step(int(round(stop / h)))
         wall = time.perf_counter() - t0
+        if not reached >= stop * (1.0 - 1e-9):  # a run that stopped early is not a time to compare
+            raise RuntimeError(f"Ecos stopped at t = {reached} s of {stop} s ({ssp.name})")
         sim.terminate()
     finally:
         sim.free()

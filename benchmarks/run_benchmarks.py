@@ -263,8 +263,9 @@ def main() -> int:
     out["ecos"] = ecos_ratio(stop, reps)
     from doe_throughput import doe_throughput
 
-    # representative sweeps (runs of seconds), and the short runs where the start-up weighs most
-    out["doe"] = doe_throughput(1.5, 16, reps=1 if args.quick else 3)
+    # a sweep of many runs of seconds (engineers sweep hundreds), and the short runs where the
+    # sweep's start-up (pool, imports: ~0.9 s) weighs most
+    out["doe"] = doe_throughput(1.5, 48, reps=1 if args.quick else 3)
     out["doe_short_runs"] = doe_throughput(0.5, 8, reps=1 if args.quick else 3)
     out["machine"]["load_average_1min_end"] = _load()
     print(f"{'scenario':<12}{'loop':>8}{'step [us]':>11}{'floor C':>10}{'floor ctypes':>14}{'overhead':>10}"

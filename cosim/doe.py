@@ -820,12 +820,27 @@ def _worker_main(conn, cache_root: str | None = None) -> None:
     os._exit(0)
 
 
+# One BLAS/OpenMP thread per worker: the pool already fills the cores with processes, and
+# OpenBLAS's own threads (one per core each, spinning after every call) made two workers on two
+# cores 9 % slower per run than one alone; with one thread each, 3.6 % (benchmarks/doe_throughput.py:
+# speed-up 1.57 -> 1.78 on 16 runs of 1.5 s).  A value the user has set is kept.
+WORKER_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 class _Worker:
     def __init__(self, ctx, cache_root: str | None = None):
         self.conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_worker_main, args=(child, cache_root), daemon=True,
                                 name="cosim-doe-worker")
-        self.proc.start()
+        # a spawned child takes os.environ as it is at start(): set the limits for it only
+        added = [k for k in WORKER_THREAD_ENV if k not in os.environ]
+        for k in added:
+            os.environ[k] = "1"
+        try:
+            self.proc.start()
+        finally:
+            for k in added:
+                os.environ.pop(k, None)
         child.close()
         self.task = None
         self.started = 0.0
