@@ -58,6 +58,7 @@ def run_metadata(result: RunResult, scenario) -> dict:
         "rejected_steps": result.rejected_steps,
         "iterations": result.iterations,
         "wall_time_s": result.wall_time,
+        "step_loop": result.metadata.get("step_loop"),  # "native" (cosim.steploop) or "python"
         "units": result.metadata.get("units"),
         "bonds": result.bond_summary,
     }
