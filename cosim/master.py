@@ -443,19 +443,17 @@ class Master:
         if exp.algorithm in ("gauss-seidel", "jacobi") and exp.extrapolation == "zoh" and \
                 all(m == 1 for m in self.rates.values()):
             self._plan = self._fast_plan()
-            if exp.algorithm == "gauss-seidel":
-                self._refresh = self._fast_plan(self.gs_refresh)
-                step_fn = self._step_gauss_seidel_fast
-            else:
-                self._refresh = self._fast_plan([u for u in self.topo if u.name in self.ft_units])
-                step_fn = self._step_jacobi_fast
+            self._gauss_seidel = exp.algorithm == "gauss-seidel"
+            self._refresh = self._fast_plan(self.gs_refresh if self._gauss_seidel else
+                                            [u for u in self.topo if u.name in self.ft_units])
+            step_fn = self._step_single_rate
         k = 0
         rejected = 0
         iterations = 0
         ecco = _EccoController(exp) if variable else None
         batch = _BondBatch(bonds, min(n_steps, 1024)) if nb and not variable else None
         native = None
-        if step_fn in (self._step_gauss_seidel_fast, self._step_jacobi_fast):
+        if step_fn == self._step_single_rate:
             native = self._native_loop(rec_idx, dec, ncol, batch)
         self.step_loop = "native" if native is not None else "python"
         err_state = np.seterr(all="ignore")  # an overflowing unit is caught by the NaN/Inf guard
@@ -622,9 +620,13 @@ class Master:
                          *u.fast_calls()))
         return plan
 
-    def _step_gauss_seidel_fast(self, t: float, h: float, k: int) -> int:
+    def _step_single_rate(self, t: float, h: float, k: int) -> int:
+        """One single-rate, zero-order-hold step: Gauss-Seidel reads each unit's outputs right after
+        its step (the next unit sees them); Jacobi steps every unit on the outputs of time t, then
+        reads them all.  Then the feed-through refresh at the new communication point."""
         take = self.Y.take
         t1 = t + h
+        gauss_seidel = self._gauss_seidel
         for u, src, view, factor, offset, put, advance, fetch in self._plan:
             if src is not None:
                 take(src, out=view)
@@ -638,33 +640,15 @@ class Master:
             if s > FMI_OK_MAX:
                 raise u.failed_call("doStep", s, t, h)
             u.time = t1
-            s = fetch()
-            if s > FMI_OK_MAX:
-                raise u.failed_call("get", s, t, h)
-        self._refresh_fast(t, h)
-        return 1
-
-    def _step_jacobi_fast(self, t: float, h: float, k: int) -> int:
-        take = self.Y.take
-        t1 = t + h
-        plan = self._plan
-        for u, src, view, factor, offset, put, advance, _ in plan:  # all inputs from time t
-            if src is not None:
-                take(src, out=view)
-                if factor is not None:
-                    view *= factor
-                    view += offset
-            s = put()
-            if s > FMI_OK_MAX:
-                raise u.failed_call("set", s, t, h)
-            s = advance(t, h)
-            if s > FMI_OK_MAX:
-                raise u.failed_call("doStep", s, t, h)
-            u.time = t1
-        for u, *_, fetch in plan:
-            s = fetch()
-            if s > FMI_OK_MAX:
-                raise u.failed_call("get", s, t, h)
+            if gauss_seidel:
+                s = fetch()
+                if s > FMI_OK_MAX:
+                    raise u.failed_call("get", s, t, h)
+        if not gauss_seidel:
+            for u, *_, fetch in self._plan:
+                s = fetch()
+                if s > FMI_OK_MAX:
+                    raise u.failed_call("get", s, t, h)
         self._refresh_fast(t, h)
         return 1
 

@@ -1,7 +1,7 @@
 """Native block loop for the single-rate, zero-order-hold Jacobi and Gauss-Seidel masters.
 
-``steploop.c`` makes the same FMI 2.0 calls as :meth:`Master._step_gauss_seidel_fast` /
-:meth:`Master._step_jacobi_fast`, in the same order with the same values, plus the NaN/Inf guard,
+``steploop.c`` makes the same FMI 2.0 calls as :meth:`Master._step_single_rate` (Gauss-Seidel
+and Jacobi), in the same order with the same values, plus the NaN/Inf guard,
 recording and bond capture, for a block of steps per ctypes call: the Python loop's own cost
 (~10 us per flight step: a numpy gather, a ctypes call and a status check per call) drops to
 about 1 us (benchmarks/).  Results are bit-identical to the Python loops (tests/test_steploop.py).
