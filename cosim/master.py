@@ -62,6 +62,17 @@ class RunResult:
             raise KeyError(f"no recorded column {name!r}; recorded: {', '.join(self.columns)}") from None
 
 
+def bond_energies(has_pos, eff_held, pos0, pos1, flow, down_flow, eff0, eff1, h: float):
+    """Energy each side of the bonds sees over a step (J): ``(e_up, e_down)``.
+
+    Upstream: its held effort times its displacement (angle change where the unit publishes an
+    angle, else flow * h); downstream: its held flow times the trapezoidal integral of its effort.
+    Arrays of one step (one value per bond) or of a block of steps (one row per step)."""
+    e_up = np.where(has_pos, eff_held * (pos1 - pos0), eff_held * flow * h)
+    e_down = down_flow * h * 0.5 * (eff0 + eff1)
+    return e_up, e_down
+
+
 class _BondMonitor:
     """Power-bond monitor (DESIGN.md section 3), vectorised over all bonds.
 
@@ -99,8 +110,8 @@ class _BondMonitor:
     def energies(self, h: float):
         Y, U = self.Y, self.U
         eff_held = U[self.up_eff]
-        e_up = np.where(self.has_pos, eff_held * (Y[self.up_pos] - self.pos0), eff_held * Y[self.up_flow] * h)
-        e_down = U[self.down_flow] * h * 0.5 * (self.eff0 + Y[self.down_eff])
+        e_up, e_down = bond_energies(self.has_pos, eff_held, self.pos0, Y[self.up_pos], Y[self.up_flow],
+                                     U[self.down_flow], self.eff0, Y[self.down_eff], h)
         return e_up, e_down, eff_held
 
     def update(self, h: float) -> None:
@@ -161,8 +172,8 @@ class _BondBatch:
             return
         u, y1, y0 = self.u_rows[:j], self.y_rows[1:j + 1], self.y_rows[:j]
         eff_held = u[:, :n]
-        e_up = np.where(m.has_pos, eff_held * (y1[:, :n] - y0[:, :n]), eff_held * y1[:, n:2 * n] * h)
-        e_down = u[:, n:] * h * 0.5 * (y0[:, 2 * n:] + y1[:, 2 * n:])
+        e_up, e_down = bond_energies(m.has_pos, eff_held, y0[:, :n], y1[:, :n], y1[:, n:2 * n], u[:, n:],
+                                     y0[:, 2 * n:], y1[:, 2 * n:], h)
         de = e_up - e_down
         # running sums in step order, as the per-step loop adds them
         e_run = np.add.accumulate(np.vstack([m.e_cum, de]))
@@ -627,15 +638,10 @@ class Master:
         take = self.Y.take
         t1 = t + h
         gauss_seidel = self._gauss_seidel
-        for u, src, view, factor, offset, put, advance, fetch in self._plan:
-            if src is not None:
-                take(src, out=view)
-                if factor is not None:
-                    view *= factor
-                    view += offset
-            s = put()
-            if s > FMI_OK_MAX:
-                raise u.failed_call("set", s, t, h)
+        put_inputs = self._put_inputs
+        for entry in self._plan:
+            put_inputs(entry, take, t, h)
+            u, advance, fetch = entry[0], entry[6], entry[7]
             s = advance(t, h)
             if s > FMI_OK_MAX:
                 raise u.failed_call("doStep", s, t, h)
@@ -656,18 +662,26 @@ class Master:
         """Feed-through pass at the new communication point over ``self._refresh`` (the single-rate
         form of :meth:`_communicate`)."""
         take = self.Y.take
-        for u, src, view, factor, offset, put, _, fetch in self._refresh:
-            if src is not None:
-                take(src, out=view)
-                if factor is not None:
-                    view *= factor
-                    view += offset
-            s = put()
+        put_inputs = self._put_inputs
+        for entry in self._refresh:
+            put_inputs(entry, take, t, h)
+            s = entry[7]()
             if s > FMI_OK_MAX:
-                raise u.failed_call("set", s, t, h)
-            s = fetch()
-            if s > FMI_OK_MAX:
-                raise u.failed_call("get", s, t, h)
+                raise entry[0].failed_call("get", s, t, h)
+
+    @staticmethod
+    def _put_inputs(entry, take, t: float, h: float) -> None:
+        """Gather a unit's inputs from the output vector (with their linear transform) and set them,
+        for a :meth:`_fast_plan` entry."""
+        u, src, view, factor, offset, put = entry[:6]
+        if src is not None:
+            take(src, out=view)
+            if factor is not None:
+                view *= factor
+                view += offset
+        s = put()
+        if s > FMI_OK_MAX:
+            raise u.failed_call("set", s, t, h)
 
     def _step_gauss_seidel(self, t: float, h: float, k: int) -> int:
         lin = self.exp.extrapolation == "linear"
