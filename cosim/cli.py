@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 from .errors import CosimError, InputError, UnitFailure
+from .scenario import use_fmu_dir
 
 
 def _parse_set(items: list[str]) -> dict[str, object]:
@@ -90,16 +92,6 @@ def cmd_run(args) -> int:
     return 0
 
 
-def use_fmu_dir(sc, fmu_dir: Path) -> None:
-    """Take every unit's FMU from ``fmu_dir`` (same file name) instead of the scenario's path."""
-    if not fmu_dir.is_dir():
-        raise InputError("--fmu-dir: folder not found", file=str(fmu_dir))
-    for spec in sc.units.values():
-        candidate = fmu_dir / spec.fmu.name
-        if candidate.is_file():
-            spec.fmu = candidate.resolve()
-
-
 def cmd_analyze(args) -> int:
     from .records import read_record
     from .report import analysis_settings, write_analysis
@@ -128,10 +120,21 @@ def cmd_analyze(args) -> int:
 def cmd_correlate(args) -> int:
     import time
 
-    from .correlation import Settings, correlate
+    from .correlation import BearingGeometry, Settings, correlate
 
+    geometry = BearingGeometry()
+    if args.bearing:
+        try:
+            parts = [float(x) for x in args.bearing.split(",")]
+            geometry = BearingGeometry(balls=int(parts[0]), ball_to_pitch=parts[1],
+                                       contact_angle=math.radians(parts[2]) if len(parts) > 2 else 0.0)
+            if len(parts) not in (2, 3) or geometry.balls < 3 or not 0 < geometry.ball_to_pitch < 1:
+                raise ValueError
+        except (ValueError, IndexError):
+            raise InputError(f"--bearing {args.bearing!r}: give BALLS,D_BALL/D_PITCH[,CONTACT_ANGLE_DEG], "
+                             "e.g. 11,0.2,0") from None
     settings = Settings(alpha=args.false_alarm, fit_window=args.fit_window, workers=args.workers,
-                        bic_threshold=args.bic_threshold, f_max=args.f_max)
+                        bic_threshold=args.bic_threshold, f_max=args.f_max, bearing=geometry)
     t0 = time.perf_counter()
     rep = correlate(args.record, args.output, scenario=args.scenario, fmu_dir=args.fmu_dir, settings=settings,
                     figures=not args.no_figures)
@@ -254,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--bic-threshold", type=float, default=6.0, help="BIC drop an effect must give")
     c.add_argument("--f-max", type=float, default=500.0, help="upper frequency of the comparison (Hz)")
     c.add_argument("--workers", type=int, default=2, help="parallel model runs")
+    c.add_argument("--bearing", help="wave-generator bearing geometry BALLS,D_BALL/D_PITCH[,CONTACT_DEG] that "
+                   "bounds the orders a bearing ripple may take (default 11,0.2,0)")
     c.add_argument("--no-figures", action="store_true")
     c.set_defaults(func=cmd_correlate)
 

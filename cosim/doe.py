@@ -511,7 +511,7 @@ def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dic
     base_over.update(overrides or {})
     sc = load_scenario(spec.scenario_path)
     if fmu_dir:
-        from .cli import use_fmu_dir
+        from .scenario import use_fmu_dir
 
         use_fmu_dir(sc, Path(fmu_dir))
     try:

@@ -1,4 +1,4 @@
-"""Reading time records: measured test records (``../shared/measured/README.md`` format)
+"""Reading time records: measured test records (``examples/measured/README.md`` format)
 and the platform's own ``results.csv``.
 
 A record is a CSV file with a header row whose first column is ``time`` (s, uniform,

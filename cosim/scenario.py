@@ -564,3 +564,14 @@ def apply_overrides(sc: Scenario, overrides: dict[str, object]) -> None:
         if not isinstance(exp.rates, dict) or any(u not in sc.units for u in exp.rates):
             raise InputError(f"override experiment.rates: {exp.rates!r} must map unit names to integers")
         check_experiment(exp, sc.path, "", origin="after the overrides")
+
+
+def use_fmu_dir(sc: Scenario, fmu_dir: Path) -> None:
+    """Take every unit's FMU from ``fmu_dir`` (same file name) instead of the scenario's path."""
+    fmu_dir = Path(fmu_dir)
+    if not fmu_dir.is_dir():
+        raise InputError("--fmu-dir: folder not found", file=str(fmu_dir))
+    for spec in sc.units.values():
+        candidate = fmu_dir / spec.fmu.name
+        if candidate.is_file():
+            spec.fmu = candidate.resolve()

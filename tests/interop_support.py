@@ -31,8 +31,7 @@ def build_dynamometer_load(out: Path) -> Path:
 
 def third_party_scenario(name: str, fmu_dir: Path, tp_dir: Path, overrides: dict | None = None):
     """A scenario of third_party/scenarios/ with our FMUs from ``fmu_dir``, theirs from ``tp_dir``."""
-    from cosim.cli import use_fmu_dir
-    from cosim.scenario import load_scenario
+    from cosim.scenario import load_scenario, use_fmu_dir
 
     sc = load_scenario(THIRD_PARTY / "scenarios" / name, overrides)
     use_fmu_dir(sc, fmu_dir)

@@ -81,9 +81,7 @@ def test_requirement_mask_verdicts_and_margin():
 
 
 def test_analysis_json_shape_on_the_measured_record(tmp_path):
-    rec = ROOT.parent / "shared" / "measured" / "E1.csv"
-    if not rec.is_file():
-        pytest.skip("shared/measured/E1.csv not present")
+    rec = ROOT / "examples" / "measured" / "E1.csv"
     p = subprocess.run([sys.executable, "-m", "cosim", "analyze", str(rec), "-o", str(tmp_path),
                         "--requirement", str(ROOT / "scenarios/requirements/esmats2013_table1.toml")],
                        capture_output=True, text=True)

@@ -41,10 +41,11 @@ CASES = {
                         {"kinematic_error_2x": 1.5e-4}),
     # A ripple between wave generator and housing is internal to the SADM: below the rotor's
     # magnetic-stiffness resonance (~100 Hz here) the stator reacts it and Tz sees only
-    # (f / f_rotor)^2 of it, so the test uses a bearing order that lands at 37 Hz.
-    "bearing_ripple": ({"hd.bearing_ripple": 4e-3, "hd.bearing_ripple_order": 37.3, "hd.bearing_ripple_phase": 1.0},
+    # (f / f_rotor)^2 of it, so the test uses a bearing order of the declared geometry that lands
+    # at 40 Hz: the 6th harmonic of the inner-race ball pass (BPFI = 6.6 for 11 balls, d/D = 0.2).
+    "bearing_ripple": ({"hd.bearing_ripple": 4e-3, "hd.bearing_ripple_order": 39.6, "hd.bearing_ripple_phase": 1.0},
                        TestPoint(step_rate=200.0, microsteps=4, duration=4.0), "bearing_ripple",
-                       {"bearing_ripple": 4e-3, "bearing_ripple_order": 37.3}),
+                       {"bearing_ripple": 4e-3}),
 }
 
 
@@ -72,6 +73,8 @@ def test_line_effect_is_found_and_fitted(tmp_path, all_fmus, case):
     eff = added[0]
     for p, v in expect.items():
         assert eff["parameters"][p] == pytest.approx(v, rel=0.25), (p, eff["parameters"])
+        lo, hi = eff["intervals"][p]
+        assert lo < eff["parameters"][p] < hi, eff["intervals"]
     eb, ea = rep["error_before"]["Tz"], rep["error_after"]["Tz"]
     assert ea["log_spectral_distance_db"] <= eb["log_spectral_distance_db"] / 3, (eb, ea)
     assert _line_error(rep, eff["signature_hz"], "error_after") <= _line_error(rep, eff["signature_hz"],
@@ -135,15 +138,18 @@ def test_cross_validation_on_a_second_operating_point(tmp_path, all_fmus):
 
 
 def test_measured_record_e1_phase_current_offset(tmp_path, all_fmus):
-    rec = ROOT.parent / "shared" / "measured" / "E1.csv"
-    if not rec.is_file():
-        pytest.skip("shared/measured/E1.csv not present")
+    rec = ROOT / "examples" / "measured" / "E1.csv"
     rep = correlate(rec, tmp_path / "e1", fmu_dir=all_fmus, settings=Settings(fit_window=4.0), figures=True)
-    off = [e for e in rep["effects_added"] if e["name"] == "phase_current_offset"]
-    assert off, "\n".join(rep["log"])
+    # the test team found an offset, and nothing else: no other effect may be added
+    assert [e["name"] for e in rep["effects_added"]] == ["phase_current_offset"], "\n".join(rep["log"])
+    off = rep["effects_added"]
     # the test team's investigation: a DC offset of about +10 mA on coil 1
     assert off[0]["parameters"]["offset_coil1"] == pytest.approx(0.010, rel=0.25)
     assert abs(off[0]["parameters"]["offset_coil2"]) < 0.2 * off[0]["parameters"]["offset_coil1"]
+    lo, hi = off[0]["intervals"]["offset_coil1"]
+    # the interval holds the transfer-path error of the model on its other lines (6-20 % on E1)
+    assert lo < 0.010 < hi and hi - lo < 0.7 * off[0]["parameters"]["offset_coil1"], (lo, hi)
+    assert rep["unexplained"], "the lines the model still misses (8 and 12 f_e) must be listed"
     assert rep["error_after"]["Tz"]["log_spectral_distance_db"] < rep["error_before"]["Tz"]["log_spectral_distance_db"]
     report = json.loads((tmp_path / "e1" / "correlation_report.json").read_text())
     for key in ("record", "operating_point", "noise_floor", "error_before", "effects_added", "parameter_updates",

@@ -17,7 +17,7 @@ from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from unit_driver import UnitDriver
 
-DATASHEET = Path(__file__).resolve().parents[2] / "shared" / "septa24_datasheet.toml"
+DATASHEET = Path(__file__).resolve().parents[1] / "scenarios" / "params" / "septa24_nominal.toml"  # datasheet
 HD = tomllib.loads(DATASHEET.read_text())["harmonic_drive"]
 N = HD["ratio"]
 K = HD["stiffness"]

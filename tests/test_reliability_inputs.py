@@ -432,10 +432,6 @@ def test_cli_bad_records_exit_2_with_one_line(tmp_path):
 
 
 def test_measured_record_of_the_test_team_loads():
-    measured = Path(__file__).resolve().parents[2] / "shared" / "measured" / "E1.csv"
-    if not measured.is_file():
-        measured = Path("/work/shared/measured/E1.csv")
-    if not measured.is_file():
-        pytest.skip("no measured record here")
+    measured = Path(__file__).resolve().parents[1] / "examples" / "measured" / "E1.csv"
     r = read_record(measured, require_sidecar=True)
     assert abs(r.fs - 2000.0) < 1e-6 and "Tz" in r.channels

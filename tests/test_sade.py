@@ -36,7 +36,7 @@ SR = 100  # full steps per second used by the staircase tests
 OUT = ("coil1_v", "coil2_v", "coil1_i_ref", "coil2_i_ref", "electrical_angle", "microstep_count")
 L_COIL, R_COIL = 0.02, 30.0  # H, Ohm (datasheet motor)
 KP, KI, VS = 63.0, 9.4e4, 28.0
-DATASHEET = Path(__file__).resolve().parents[2] / "shared" / "septa24_datasheet.toml"
+DATASHEET = Path(__file__).resolve().parents[1] / "scenarios" / "params" / "septa24_nominal.toml"  # datasheet
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +84,6 @@ def test_builds_validates_and_declares_interface(fmu):
 
 
 def test_datasheet_values_are_parameter_starts(fmu):
-    if not DATASHEET.exists():
-        pytest.skip(f"{DATASHEET} not available")
     sheet = tomllib.loads(DATASHEET.read_text())["sade"]
     with zipfile.ZipFile(fmu) as zf:
         root = ET.fromstring(zf.read("modelDescription.xml"))

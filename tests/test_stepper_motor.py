@@ -23,7 +23,7 @@ from fmpy import read_model_description
 from unit_driver import UnitDriver
 
 ROOT = Path(__file__).resolve().parents[1]
-DATASHEET = ROOT.parent / "shared" / "septa24_datasheet.toml"
+DATASHEET = ROOT / "scenarios" / "params" / "septa24_nominal.toml"  # datasheet
 
 # Datasheet values (fmus_src/stepper_motor.py defaults; checked in test_defaults_are_datasheet).
 NR = 50
@@ -103,8 +103,6 @@ def t_em_ref(phi, i1, i2, km=KM, isat=ISAT, td=TD, detent_phase=0.0):
 
 def test_defaults_are_datasheet(fmu):
     """Convention 2: every [motor] key of the datasheet is a parameter with the datasheet start."""
-    if not DATASHEET.exists():
-        pytest.skip(f"{DATASHEET} not found")
     sheet = tomllib.loads(DATASHEET.read_text())["motor"]
     md = {v.name: v for v in read_model_description(str(fmu)).modelVariables}
     for key, value in sheet.items():

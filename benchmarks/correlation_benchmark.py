@@ -1,0 +1,282 @@
+"""Correlation benchmark: records the model did not make, with its detection and false-discovery rates.
+
+    python benchmarks/correlation_benchmark.py [--quick] [--out DIR] [--only N ...]
+
+Every record comes from the test bench's hardware emulator (:mod:`cosim.testbench.emulator`):
+physics independent of the FMUs with other modelling choices (friction law and regularisation,
+DAC convention, damping law, integrator and rate, causal or zero-phase anti-alias filter), hardware
+off its datasheet by 5-20 % (stiffness, detent, resistance, friction, torque constant), facility
+tones at random frequencies that are not drive orders (some within a line-width of one), and clean
+records.  Operating points: 8-64 microsteps, 20-120 full steps/s, 0.2-0.5 A, both full-step modes.
+
+For each record the loop runs as ``cosim correlate`` would; the table counts, per injected effect,
+found / sized within 25 % / true value inside the 95 % interval / missed, and per record the false
+effects added (an effect that was not injected) and the facility tones (listed under
+``unexplained`` and never fitted).  Targets (issue: correlation that adds only what is real):
+false effect on at most 5 % of records; every injected effect found in at least 90 % of its
+records and sized within 25 %; tones unexplained in at least 95 %; intervals cover the truth in at
+least 90 %.  Results: ``DIR/benchmark.json`` and the table on stdout (docs/correlation.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+OPERATING_POINTS = [  # (mode, microsteps, peak current A, full steps/s)
+    ("microstep", 16, 0.4, 50.0),
+    ("microstep", 8, 0.3, 80.0),
+    ("microstep", 64, 0.2, 20.0),
+    ("microstep", 32, 0.5, 120.0),
+    ("fullstep_current", 1, 0.4, 40.0),
+    ("fullstep_voltage", 1, 0.4, 60.0),
+    ("microstep", 4, 0.4, 100.0),
+]
+# what each record of an operating point holds; the last kind rotates with the operating point
+KINDS = ["clean", "tone", "phase_current_offset", "phase_gain_imbalance", "torque_harmonic"]
+ROTATING = ["kinematic_error", "mount_resonance", "detent_torque", "tone_near_order", "slip_ring_noise",
+            "kinematic_error", "mount_resonance"]
+SADE_EFFECTS = {"phase_current_offset", "phase_gain_imbalance"}  # no current loop in the voltage mode
+OFF_NOMINAL = ("hd.stiffness", "motor.detent_torque", "motor.resistance", "hd.output_bearing_coulomb",
+               "slip_ring.coulomb", "motor.torque_constant")
+# main amplitude parameter of each effect (sized within 25 %, interval coverage)
+MAIN = {"phase_current_offset": "offset_coil1", "phase_gain_imbalance": "gain_error_coil2",
+        "torque_harmonic": "torque_harmonic_4", "kinematic_error": "kinematic_error_2x",
+        "mount_resonance": "mount_frequency", "detent_torque": "detent_torque", "slip_ring_noise": "noise_rms"}
+
+
+def drive_orders(step_rate: float, microsteps: int) -> list[float]:
+    f_e = step_rate / 4
+    return [n * f_e for n in range(1, 200)] + [microsteps * step_rate]
+
+
+def random_tone(rng, f_lo: float, f_hi: float, step_rate: float, microsteps: int, near: bool, bin_hz: float):
+    orders = drive_orders(step_rate, microsteps)
+    amp = float(rng.uniform(6e-4, 3e-3))
+    if near:  # within a line-width of a drive order: tracing matches it, falsification must not
+        n = int(rng.integers(5, 20))
+        f = n * step_rate / 4 + float(rng.choice([-1, 1])) * float(rng.uniform(0.4, 1.0)) * bin_hz
+        return (f, amp, float(rng.uniform(0, 2 * math.pi)))
+    while True:
+        f = float(rng.uniform(f_lo, f_hi))
+        if min(abs(f - o) for o in orders) > 1.0:
+            return (f, amp, float(rng.uniform(0, 2 * math.pi)))
+
+
+def hidden_for(kind: str, rng, ipk: float, step_rate: float) -> tuple[dict, dict]:
+    """(hidden effects, facility mount) of a record kind; values the emulator takes."""
+    if kind == "phase_current_offset":
+        return {"sade.offset_coil1": float(rng.uniform(0.02, 0.04) * ipk * rng.choice([-1, 1]))}, {}
+    if kind == "phase_gain_imbalance":
+        return {"sade.gain_error_coil2": float(rng.uniform(0.04, 0.08) * rng.choice([-1, 1]))}, {}
+    if kind == "torque_harmonic":
+        return {"motor.torque_harmonic_4": float(rng.uniform(0.03, 0.06)),
+                "motor.torque_harmonic_4_phase": float(rng.uniform(-math.pi, math.pi))}, {}
+    if kind == "kinematic_error":
+        return {"hd.kinematic_error_2x": float(rng.uniform(1.0e-4, 2.0e-4) * (100.0 / step_rate) ** 0.5),
+                "hd.kinematic_error_2x_phase": float(rng.uniform(-math.pi, math.pi))}, {}
+    if kind == "detent_torque":
+        return {"motor.detent_torque": float(0.01 * rng.choice([0.6, 1.5]))}, {}
+    if kind == "slip_ring_noise":
+        return {"slip_ring.noise_rms": float(rng.uniform(0.006, 0.012)),
+                "slip_ring.noise_bandwidth": float(rng.uniform(60.0, 150.0))}, {}
+    if kind == "mount_resonance":
+        return {}, {"mount_frequency": float(rng.uniform(140.0, 260.0)),
+                    "mount_damping": float(rng.uniform(0.03, 0.08))}
+    return {}, {}
+
+
+def plan(seed: int = 2026) -> list[dict]:
+    from cosim.testbench.emulator import ModellingChoices
+
+    rng = np.random.default_rng(seed)
+    laws = ["tanh", "linear_saturated", "stribeck_exp", "karnopp"]
+    cases = []
+    for i, (mode, mu, ipk, rate) in enumerate(OPERATING_POINTS):
+        for kind in KINDS + [ROTATING[i]]:
+            if mode == "fullstep_voltage" and kind in SADE_EFFECTS:
+                kind = "detent_torque" if kind == "phase_current_offset" else "kinematic_error"
+            hidden, mount = hidden_for(kind, rng, ipk, rate)
+            if kind == "detent_torque":
+                off = {k: 1.0 for k in OFF_NOMINAL if k != "motor.detent_torque"}
+            else:
+                off = {k: 1.0 for k in OFF_NOMINAL}
+            for k in off:
+                off[k] = float(1.0 + rng.choice([-1, 1]) * rng.uniform(0.05, 0.20))
+            if kind == "detent_torque":  # the injected detent is the hardware's true one
+                off.pop("motor.detent_torque", None)
+            choices = ModellingChoices(
+                friction_law=str(rng.choice(laws)), friction_regularisation=float(rng.choice([3e-4, 1e-3, 3e-3])),
+                dac_full_scale_convention=str(rng.choice(["2^n-1", "2^n"])),
+                damping_law=str(rng.choice(["viscous", "loss_factor"])),
+                integrator=str(rng.choice(["rk4", "rk2"])), rate_hz=float(rng.choice([20000.0, 40000.0])),
+                anti_alias=str(rng.choice(["causal", "zero_phase"])))
+            duration = 6.0
+            tones = []
+            if kind in ("tone", "tone_near_order"):
+                bin_hz = 1.0 / (2 * duration / 3)  # of the fit window (two thirds of the record)
+                tones.append(random_tone(rng, 3.0, 700.0, rate, mu, kind == "tone_near_order", bin_hz))
+            elif rng.uniform() < 0.3:  # a tone next to a real effect, too
+                tones.append(random_tone(rng, 3.0, 700.0, rate, mu, False, 0.25))
+            cases.append({"index": len(cases), "kind": kind, "mode": mode, "microsteps": mu, "peak_current": ipk,
+                          "step_rate": rate, "hidden": hidden, "mount": mount, "off_nominal": off,
+                          "choices": asdict(choices), "tones": tones, "duration": duration,
+                          "drive_time": float(rng.uniform(1.0, 2.0)), "seed": int(rng.integers(1 << 30))})
+    return cases
+
+
+def truth(case: dict) -> dict[str, dict]:
+    """Injected effect name -> {param: true value}."""
+    out: dict[str, dict] = {}
+    for key, v in case["hidden"].items():
+        name = key.split(".", 1)[1]
+        for eff, main in MAIN.items():
+            if name == main:
+                out[eff] = {name: v}
+    if case["mount"]:
+        out["mount_resonance"] = {"mount_frequency": case["mount"]["mount_frequency"]}
+    return out
+
+
+def run_case(case: dict, folder: Path, workers: int) -> dict:
+    from cosim.correlation import Settings, correlate
+    from cosim.testbench import Facility, TestPoint
+    from cosim.testbench.emulator import ModellingChoices, emulate_record
+
+    point = TestPoint(mode=case["mode"], microsteps=case["microsteps"], peak_current=case["peak_current"],
+                      step_rate=case["step_rate"], drive_time=case["drive_time"], duration=case["duration"],
+                      description=f"benchmark record {case['index']}")
+    fac = Facility(seed=case["seed"], **({"mount_frequency": case["mount"]["mount_frequency"],
+                                          "mount_damping": case["mount"]["mount_damping"]} if case["mount"] else {}))
+    stem = folder / f"rec{case['index']:02d}"
+    t0 = time.perf_counter()
+    rec = emulate_record(stem, point, hidden=case["hidden"], off_nominal=case["off_nominal"], facility=fac,
+                         choices=ModellingChoices(**case["choices"]), tones=tuple(tuple(t) for t in case["tones"]),
+                         seed=case["seed"])
+    t1 = time.perf_counter()
+    rep = correlate(rec, folder / f"rec{case['index']:02d}_out", settings=Settings(fit_window=0.0, workers=workers),
+                    figures=False)
+    return {"report": rep, "emulate_s": t1 - t0, "correlate_s": time.perf_counter() - t1}
+
+
+def score(case: dict, rep: dict) -> dict:
+    true = truth(case)
+    added = {e["name"]: e for e in rep["effects_added"]}
+    updates = {u["parameter"]: u for u in rep["parameter_updates"]}
+    out = {"index": case["index"], "kind": case["kind"], "op": f"{case['mode']} {case['microsteps']} "
+           f"{case['peak_current']} A {case['step_rate']:g}/s", "effects": {}, "false": [], "tones": []}
+    for eff, params in true.items():
+        (pname, tv), = params.items()
+        got, iv = None, None
+        if eff in added:
+            got, iv = added[eff]["parameters"].get(pname), added[eff]["intervals"].get(pname)
+        elif pname in updates:
+            got, iv = updates[pname]["after"], updates[pname]["interval"]
+        r = {"found": got is not None, "true": tv, "fitted": got, "interval": iv}
+        if got is not None:
+            r["sized"] = abs(abs(got) - abs(tv)) <= 0.25 * abs(tv) and (got * tv >= 0 or eff in MAIN and
+                                                                          "phase" in pname)
+            r["covered"] = iv is not None and iv[0] <= got and min(iv) <= tv <= max(iv)
+        out["effects"][eff] = r
+    out["false"] = [n for n in added if n not in true]
+    out["updates"] = [u["parameter"] for u in rep["parameter_updates"]]
+    for f, amp, _ in case["tones"]:
+        fitted = any(abs(f - s) < 0.5 for e in rep["effects_added"] for s in e["signature_hz"])
+        listed = any(u["freq_hz"] is not None and abs(u["freq_hz"] - f) < 0.5 and u["kind"] != "broadband"
+                     for u in rep["unexplained"])
+        out["tones"].append({"freq_hz": f, "amplitude": amp, "fitted": fitted, "unexplained": listed})
+    eb, ea = rep["error_before"]["Tz"], rep["error_after"]["Tz"]
+    out["lsd_db"] = [eb["log_spectral_distance_db"], ea["log_spectral_distance_db"]]
+    out["nrmse"] = [eb["nrmse"], ea["nrmse"]]
+    out["model_runs"] = rep["model_runs"]
+    return out
+
+
+def table(scores: list[dict]) -> str:
+    lines = ["| effect | records | found | sized within 25 % | interval covers truth | missed |",
+             "|---|---|---|---|---|---|"]
+    effects = sorted({e for s in scores for e in s["effects"]})
+    tot = {"n": 0, "found": 0, "sized": 0, "covered": 0}
+    for eff in effects:
+        rs = [s["effects"][eff] for s in scores if eff in s["effects"]]
+        n, found = len(rs), sum(r["found"] for r in rs)
+        sized, covered = sum(r.get("sized", False) for r in rs), sum(r.get("covered", False) for r in rs)
+        tot["n"] += n
+        tot["found"] += found
+        tot["sized"] += sized
+        tot["covered"] += covered
+        lines.append(f"| {eff} | {n} | {found} | {sized} | {covered} | {n - found} |")
+    lines.append(f"| **all** | {tot['n']} | {tot['found']} ({100 * tot['found'] / max(tot['n'], 1):.0f} %) | "
+                 f"{tot['sized']} ({100 * tot['sized'] / max(tot['n'], 1):.0f} %) | {tot['covered']} "
+                 f"({100 * tot['covered'] / max(tot['found'], 1):.0f} % of found) | {tot['n'] - tot['found']} |")
+    nrec = len(scores)
+    false = [s for s in scores if s["false"]]
+    tones = [t for s in scores for t in s["tones"]]
+    ok_tones = sum(t["unexplained"] and not t["fitted"] for t in tones)
+    clean = [s for s in scores if s["kind"] in ("clean", "tone", "tone_near_order")]
+    lines += ["", f"- records: {nrec} over {len({s['op'] for s in scores})} operating points",
+              f"- records with a false effect added: {len(false)} ({100 * len(false) / max(nrec, 1):.1f} %, target "
+              "<= 5 %): " + (", ".join(f"#{s['index']} {s['kind']} -> {'+'.join(s['false'])}" for s in false)
+                             or "none"),
+              f"- clean records (with or without a tone) with nothing added: "
+              f"{sum(not s['false'] for s in clean)} of {len(clean)}",
+              f"- facility tones listed unexplained and never fitted: {ok_tones} of {len(tones)} "
+              f"({100 * ok_tones / max(len(tones), 1):.0f} %, target >= 95 %)",
+              "- parameter updates made: " + (", ".join(f"#{s['index']} {'+'.join(s['updates'])}" for s in scores
+                                                          if s["updates"]) or "none"),
+              f"- median log-spectral distance before -> after: {np.median([s['lsd_db'][0] for s in scores]):.2f} -> "
+              f"{np.median([s['lsd_db'][1] for s in scores]):.2f} dB; records where it got worse: "
+              f"{sum(s['lsd_db'][1] > s['lsd_db'][0] + 0.25 for s in scores)}"]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="one record of each kind (7 records)")
+    ap.add_argument("--only", type=int, nargs="*", help="record indices to run")
+    ap.add_argument("--out", help="folder for the records, reports and benchmark.json (default: a temp folder)")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    cases = plan()
+    if args.quick:
+        seen, sub = set(), []
+        for c in cases:
+            if c["kind"] not in seen:
+                seen.add(c["kind"])
+                sub.append(c)
+        cases = sub[:7]
+    if args.only:
+        cases = [c for c in cases if c["index"] in set(args.only)]
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="corr_bench_"))
+    out.mkdir(parents=True, exist_ok=True)
+    scores = []
+    t0 = time.perf_counter()
+    for c in cases:
+        r = run_case(c, out, args.workers)
+        s = score(c, r["report"])
+        s.update(emulate_s=r["emulate_s"], correlate_s=r["correlate_s"])
+        scores.append(s)
+        print(f"#{c['index']:02d} {c['kind']:22s} {s['op']:32s} added={[e for e in r['report']['effects_added']]!s:.0}"
+              f"{[e['label'] for e in r['report']['effects_added']]} updates={s['updates']} false={s['false']} "
+              f"tones={[(round(t['freq_hz'], 2), t['unexplained'], t['fitted']) for t in s['tones']]} "
+              f"({r['correlate_s']:.0f} s)", flush=True)
+        (out / "benchmark.json").write_text(json.dumps({"cases": cases, "scores": scores}, indent=1, default=float))
+    print()
+    print(table(scores))
+    print(f"\n{len(scores)} records in {time.perf_counter() - t0:.0f} s; results in {out}/benchmark.json")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,80 @@
+"""Close the loop with measured data (``cosim correlate RECORD.csv -o DIR``).
+
+One module per concern (docs/correlation.md, docs/architecture.md):
+
+- :mod:`.operating` -- the record's operating point, the scenario's unit roles;
+- :mod:`.runner` -- model runs at that point (parallel, cached);
+- :mod:`.spectral`, :mod:`.residual` -- exact-frequency lines, detection, windows, evaluations;
+- :mod:`.effects`, :mod:`.broadband` -- the catalogue of candidate effects, one class each;
+- :mod:`.fit`, :mod:`.criteria` -- least squares with intervals, information criteria;
+- :mod:`.falsify` -- the tests a candidate must pass before it is kept;
+- :mod:`.loop` -- the loop (:class:`Correlator`);
+- :mod:`.report`, :mod:`.outputs` -- the report, markdown, correlated scenario and figures.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+from ..records import read_record
+from .effects import BearingGeometry, DriveFrequencies
+from .loop import Correlator, Settings
+from .operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
+from .outputs import plot_correlation, write_markdown, write_scenario
+from .report import build, errors
+from .spectral import complex_lines, detection_threshold
+
+
+def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path | None = None,
+              fmu_dir: str | Path | None = None, settings: Settings | None = None, figures: bool = True) -> dict:
+    """Run the whole procedure and write the report, scenario and figures into ``out_dir``.
+
+    Returns the report (the content of ``correlation_report.json``).
+    """
+    rec = read_record(record_path, require_sidecar=True)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cor = Correlator(rec, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
+    try:
+        cor.run()
+        rep = build(cor)
+    finally:
+        cor.runner.close()
+    params = {**cor.runner.base, **cor.final.params, "experiment.stop": cor.op.drive_time + cor.op.duration}
+    write_scenario(copy.deepcopy(cor.scenario), params, out / "correlated_scenario.toml",
+                   f"{cor.scenario_path.stem} correlated with {rec.path.name}")
+    (out / "correlation_report.json").write_text(json.dumps(rep, indent=2, default=float))
+    write_markdown(rep, out / "correlation_report.md")
+    if figures:
+        plot_correlation(cor, rep, out)
+    return rep
+
+
+def evaluate_scenario(record_path: str | Path, scenario: str | Path, fmu_dir: str | Path | None = None,
+                      baseline: str | Path | None = None, workers: int = 2) -> dict:
+    """Errors of ``scenario`` against a record at the record's operating point, next to the errors of
+    the nominal model of the record's configuration (cross-validation: nothing is refitted)."""
+    rec = read_record(record_path, require_sidecar=True)
+    out: dict = {}
+    delay = None
+    for key, path in (("before", baseline), ("after", Path(scenario))):
+        cor = Correlator(rec, Path(path) if path else None, Path(fmu_dir) if fmu_dir else None,
+                         Settings(fit_window=0.0, workers=workers))
+        try:
+            if delay is not None:
+                cor.delay = delay
+            ev = cor.evaluate({}, align=delay is None)
+            delay = cor.delay
+            out[key] = errors(cor, ev, sorted(cor.strong_lines("full", count=20)))
+        finally:
+            cor.runner.close()
+    out["record"] = rec.path.name
+    out["scenario"] = str(scenario)
+    return out
+
+
+__all__ = ["BearingGeometry", "CONFIGURATIONS", "Correlator", "DriveFrequencies", "OperatingPoint", "SCENARIO_DIR",
+           "Settings", "complex_lines", "correlate", "detection_threshold", "evaluate_scenario", "operating_overrides",
+           "unit_roles", "write_scenario"]

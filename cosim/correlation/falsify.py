@@ -1,0 +1,119 @@
+"""Falsification tests: before it is kept, a candidate must predict what it was not fitted on.
+
+Each test returns None when the candidate passes, else the reason it fails (it goes into the
+report's ``log`` and ``rejected`` list):
+
+- :func:`out_of_bounds` -- every fitted value inside its physical range (a torque harmonic is a few
+  percent of the holding torque, an offset a fraction of the peak current);
+- :func:`held_out` / :func:`held_out_reason` -- fitted on the first part of the record, the effect
+  must explain at least ``ratio`` of the same share of the residual on the held-out rest;
+- :func:`phase_lock_reason` -- a drive-locked effect's residual lines keep their phase, referred to
+  drive start, from segment to segment of the record; a facility tone near a drive order drifts
+  by ``2 pi delta T`` per segment of length T;
+- :func:`whole_record_reason` -- the whole-record errors (log-spectral distance, NRMSE, every band's
+  rms error) do not get worse.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .spectral import complex_lines, phase_coherence
+
+if TYPE_CHECKING:
+    from .effects import Proposal
+    from .loop import Correlator
+    from .residual import Evaluation
+
+MIN_SEGMENT_S = 2.0     # s: shorter segments cannot separate the lines of a round
+LSD_TOLERANCE_DB = 0.25  # dB: whole-record log-spectral distance may not rise by more
+NRMSE_TOLERANCE = 0.02  # relative rise of the whole-record NRMSE allowed
+BAND_TOLERANCE_DB = 1.0  # dB: a band's |rms error| may not rise by more
+BAND_FLIP_DB = 3.0       # dB: a band that flips from under- to over-prediction must stay within this
+BAND_MATERIAL = 0.01     # a band's error counts when its error power grows by 1 % of the record's power
+
+
+def out_of_bounds(bounds: dict[str, tuple[float, float]], values: dict) -> str | None:
+    for name, (lo, hi) in bounds.items():
+        v = values.get(name)
+        if v is not None and not lo <= v <= hi:
+            return f"{name} = {v:.4g} is outside its physical range [{lo:.4g}, {hi:.4g}]"
+    return None
+
+
+def held_out(ctx: Correlator, prop: Proposal, before: Evaluation, after: Evaluation,
+             lines: list[float]) -> tuple[float, float]:
+    """Share of the residual the candidate explains on the fit window and on the held-out part.
+
+    Drive-locked line effects: complex (phase-aligned) error on their signature lines.  Others:
+    sum of squares of the objective (lines and floor points, dB).
+    """
+    out = []
+    for part in ("fit", "held"):
+        if prop.effect.locked and prop.signature:
+            d = ctx.record_lines(prop.signature, part)
+            e0 = float(np.sum(np.abs(d - ctx.model_lines(before, prop.signature, part)) ** 2))
+            e1 = float(np.sum(np.abs(d - ctx.model_lines(after, prop.signature, part)) ** 2))
+        else:
+            e0 = float(np.sum(ctx.objective(before, lines, part=part) ** 2))
+            e1 = float(np.sum(ctx.objective(after, lines, part=part) ** 2))
+        out.append(1.0 - e1 / e0 if e0 > 0 else 0.0)
+    return out[0], out[1]
+
+
+def held_out_reason(fit_frac: float, held_frac: float, ratio: float) -> str | None:
+    if fit_frac <= 0:
+        return "it does not reduce the residual of the fit window"
+    if held_frac < ratio * fit_frac:
+        return (f"it explains {100 * held_frac:.0f} % of its residual on the held-out part against "
+                f"{100 * fit_frac:.0f} % in the fit window: it does not carry")
+    return None
+
+
+def phase_lock_reason(ctx: Correlator, prop: Proposal, before: Evaluation, min_coherence: float) -> str | None:
+    """Coherence of the residual (record - model before) at the signature lines across segments."""
+    n = len(ctx.t_full)
+    k = min(4, int(n / ctx.fs / MIN_SEGMENT_S))
+    sig = prop.signature
+    if k < 2 or not sig:
+        ctx.note(f"phase lock of {prop.effect.label()} not evaluated: record shorter than "
+                 f"{2 * MIN_SEGMENT_S:.0f} s")
+        return None
+    x, m = ctx.meas_full[ctx.primary], before.model[ctx.primary]
+    seg = n // k
+    z = []
+    for j in range(k):
+        a, b = j * seg, (j + 1) * seg
+        z.append(complex_lines(x[a:b], ctx.fs, sig, a / ctx.fs) - complex_lines(m[a:b], ctx.fs, sig, a / ctx.fs))
+    coh = phase_coherence(z)
+    if coh < min_coherence:
+        return (f"its residual lines are not phase-locked to the drive (coherence {coh:.2f} over {k} segments, "
+                f"< {min_coherence}): a tone that is not a drive order")
+    return None
+
+
+def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, stochastic: bool = False
+                        ) -> str | None:
+    """None if no whole-record error gets worse (NRMSE not asked of a stochastic effect: a noise
+    realisation cannot match the record's)."""
+    from .report import errors
+
+    eb = errors(ctx, before)[ctx.primary]
+    ea = errors(ctx, after)[ctx.primary]
+    if ea["log_spectral_distance_db"] > eb["log_spectral_distance_db"] + LSD_TOLERANCE_DB:
+        return (f"the whole-record log-spectral distance gets worse ({eb['log_spectral_distance_db']:.2f} -> "
+                f"{ea['log_spectral_distance_db']:.2f} dB)")
+    if not stochastic and ea["nrmse"] > eb["nrmse"] * (1 + NRMSE_TOLERANCE):
+        return f"the whole-record NRMSE gets worse ({eb['nrmse']:.3f} -> {ea['nrmse']:.3f})"
+    total = sum(eb["band_record_power"])
+    for (lo, hi), b, a, pd, pb, pa in zip(ea["bands_hz"], eb["band_rms_error_db"], ea["band_rms_error_db"],
+                                          eb["band_record_power"], eb["band_model_power"], ea["band_model_power"],
+                                          strict=True):
+        flip = b * a < 0 and abs(a) > BAND_FLIP_DB
+        # material: the band's error power grows by more than 1 % of the record's power in all bands
+        material = abs(pa - pd) - abs(pb - pd) > BAND_MATERIAL * total
+        if (abs(a) > abs(b) + BAND_TOLERANCE_DB or flip) and material:
+            return f"the [{lo:g}:{hi:g}] Hz band rms error gets worse ({b:+.1f} -> {a:+.1f} dB)"
+    return None

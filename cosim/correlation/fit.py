@@ -1,0 +1,97 @@
+"""Least-squares fits of the correlation with their 95 % intervals.
+
+Line effects are linear in their coordinates (offsets, gain error, the Cartesian pair
+``(A cos p, A sin p)`` of an amplitude/phase): one sensitivity run per coordinate gives the complex
+Jacobian ``J`` of the signature lines, and ``theta = argmin |J dtheta - (d - m0)|^2`` over the real
+and imaginary parts.
+
+Intervals (95 %) combine two parts, both stated in the report:
+
+- statistical: ``cov = s^2 (A^T A)^-1`` with ``s^2`` the larger of the fit's residual variance
+  ``RSS / (n - k)`` and the record's noise variance at the lines (Rayleigh scale of the floor),
+  scaled by Student's t quantile for ``n - k`` degrees of freedom;
+- transfer path: the model's gain from the parameter to the measured channel is only as right
+  as the model form.  Its relative error is estimated on the record itself, from the model's
+  error on the strong lines it already predicts (``transfer_error``), and adds in quadrature as
+  ``(eps theta)^2``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+
+@dataclass
+class LinearFit:
+    """Result of a complex linear least-squares fit.
+
+    Attributes
+    ----------
+    dtheta : update of the coordinates.
+    cov : covariance of the coordinates (statistical part only).
+    dof : degrees of freedom of the residual.
+    """
+
+    dtheta: np.ndarray
+    cov: np.ndarray
+    dof: int
+
+
+def complex_lstsq(jac: np.ndarray, resid: np.ndarray, noise: np.ndarray | None = None) -> LinearFit:
+    """Solve ``jac dtheta ~ resid`` (complex, shape (m, k) and (m,)) over real and imaginary parts.
+
+    ``noise``: per-line noise amplitude (same unit as ``resid``); the residual variance used for
+    the covariance is never taken below its mean square (the record's own noise).
+    """
+    a = np.vstack([jac.real, jac.imag])
+    b = np.concatenate([resid.real, resid.imag])
+    dtheta, *_ = np.linalg.lstsq(a, b, rcond=None)
+    n, k = a.shape
+    dof = max(n - k, 1)
+    rss = float(np.sum((a @ dtheta - b) ** 2))
+    s2 = rss / dof
+    if noise is not None and len(noise):
+        s2 = max(s2, float(np.mean(np.asarray(noise) ** 2)))
+    try:
+        cov = s2 * np.linalg.inv(a.T @ a)
+    except np.linalg.LinAlgError:
+        cov = np.full((k, k), np.inf)
+    return LinearFit(dtheta, cov, dof)
+
+
+def interval(value: float, std: float, dof: int, rel_model: float = 0.0) -> list[float]:
+    """95 % interval ``value +- sqrt((t_{0.975, dof} std)^2 + (1.96 rel_model value)^2)``: Student's t
+    for the statistical part, the normal quantile for the transfer-path part (its own estimate)."""
+    t = float(stats.t.ppf(0.975, max(dof, 1)))
+    half = math.sqrt((t * std) ** 2 + (1.96 * rel_model * value) ** 2)
+    return [float(value - half), float(value + half)]
+
+
+def polar_std(c: float, s: float, cov2: np.ndarray) -> tuple[float, float]:
+    """Standard deviations of amplitude ``hypot(c, s)`` and phase ``atan2(s, c)`` from the 2x2
+    covariance of the Cartesian pair (first-order propagation)."""
+    a = math.hypot(c, s)
+    if a == 0.0:
+        return math.sqrt(max(cov2[0, 0], 0.0)), math.pi
+    ga = np.array([c / a, s / a])
+    gp = np.array([-s / a ** 2, c / a ** 2])
+    return math.sqrt(max(float(ga @ cov2 @ ga), 0.0)), math.sqrt(max(float(gp @ cov2 @ gp), 0.0))
+
+
+def transfer_error(measured: np.ndarray, model: np.ndarray, floor: np.ndarray, lo: float = 0.03,
+                   hi: float = 0.5) -> float:
+    """Relative error of the model's transfer path, from the lines it already predicts.
+
+    RMS of ``ln(model / measured)`` over the lines where both stand 10 times above the floor
+    (a line the model lacks tells nothing about its transfer), clipped to ``[lo, hi]``; ``lo``
+    when no line qualifies.
+    """
+    ok = (measured > 10 * floor) & (model > 10 * floor)
+    if ok.sum() == 0:
+        return lo
+    e = float(np.sqrt(np.mean(np.log(model[ok] / measured[ok]) ** 2)))
+    return float(min(max(e, lo), hi))

@@ -1,0 +1,188 @@
+"""Files a correlation writes: the markdown summary, the correlated scenario, the figures."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..analysis import amplitude_spectrum
+from ..scenario import Scenario
+
+if TYPE_CHECKING:
+    from .loop import Correlator
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def write_scenario(sc: Scenario, params: dict[str, object], path: Path, title: str) -> Path:
+    """Write ``sc`` with parameter overrides ``{"unit.param": v}`` as a runnable TOML file."""
+    path = Path(path)
+    base = path.parent
+    exp = sc.experiment
+    lines = [f"# {title}", f"title = {_toml_value(title)}", "", "[experiment]"]
+    values = {k: getattr(exp, k) for k in ("start", "stop", "step", "algorithm", "extrapolation")}
+    if exp.order:
+        values["order"] = exp.order
+    merged = {n: dict(u.parameters) for n, u in sc.units.items()}
+    for key, v in params.items():
+        unit, name = key.split(".", 1)
+        if unit == "experiment":
+            values[name] = v
+        else:
+            merged[unit][name] = v
+    lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    for n, u in sc.units.items():
+        lines += ["", f"[units.{n}]", f"fmu = {_toml_value(os.path.relpath(u.fmu, base))}"]
+        if merged[n]:
+            lines.append(f"[units.{n}.parameters]")
+            for k, v in merged[n].items():
+                lines.append(f"{k} = {_toml_value(v)}")
+    for c in sc.connections:
+        lines += ["", "[[connections]]", f"from = \"{c.src_unit}.{c.src_var}\"", f"to = \"{c.dst_unit}.{c.dst_var}\""]
+        if c.factor != 1.0:
+            lines.append(f"factor = {_toml_value(c.factor)}")
+        if c.offset != 0.0:
+            lines.append(f"offset = {_toml_value(c.offset)}")
+    if sc.record:
+        lines += ["", "[record]", f"variables = {_toml_value(sc.record)}", f"decimation = {sc.decimation}"]
+    if sc.analysis:
+        lines += ["", "[analysis]"]
+        for k, v in sc.analysis.items():
+            if k == "requirement":
+                v = os.path.relpath(sc.path.parent / v, base)
+            lines.append(f"{k} = {_toml_value(v)}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _iv(iv) -> str:
+    return "" if not iv else f" [{iv[0]:.3g}, {iv[1]:.3g}]"
+
+
+def write_markdown(rep: dict, path: Path) -> None:
+    """One-page summary of a correlation report (values with their 95 % intervals)."""
+    ch = next(iter(rep["error_before"]))
+    eb, ea = rep["error_before"][ch], rep["error_after"][ch]
+    op = rep["operating_point"]
+    unit = "N" if ch.startswith("F") else "N.m"
+    det = rep["detection"]
+    md = [f"# Correlation of {rep['record']}", "",
+          f"Operating point: {op['mode']}, {op['microsteps']} microsteps, {op['peak_current']} A, "
+          f"{op['step_rate']} full steps/s, {op['temperature']} degC. Drive frequencies: "
+          + ", ".join(f"{k} = {v:.4g} Hz" for k, v in rep["drive_frequencies_hz"].items()) + ".",
+          f"Noise floor (median flat-top amplitude, {ch}): {rep['noise_floor'][ch]:.3g} {unit}. "
+          f"Detection: lines {det['threshold_db_over_median_floor']:.1f} dB above the local floor "
+          f"(family-wise false alarm {det['false_alarm_probability']:.0%} over {det['bins_tested']} bins), "
+          "above the model by 3 noise amplitudes and 25 %.",
+          f"Fit window {rep['fit_window_s']:.2f} s, held out {rep['held_out_s']:.2f} s; errors on the whole record. "
+          f"Transfer-path error of the model (its strong lines): {100 * rep['transfer_path_error']:.1f} %.", "",
+          "## Error before and after (whole record)", "",
+          "| metric | before | after |", "|---|---|---|",
+          f"| log-spectral distance [dB] | {eb['log_spectral_distance_db']:.2f} | "
+          f"{ea['log_spectral_distance_db']:.2f} |",
+          f"| NRMSE (time domain, aligned) [1] | {eb['nrmse']:.3f} | {ea['nrmse']:.3f} |"]
+    for (lo, hi), b, a in zip(eb["bands_hz"], eb["band_rms_error_db"], ea["band_rms_error_db"], strict=True):
+        md.append(f"| band rms error [{lo:g}:{hi:g}] Hz [dB] | {b:+.1f} | {a:+.1f} |")
+    md += ["", "## Effects added (value [95 % interval])", ""]
+    for e in rep["effects_added"]:
+        md.append(f"- **{e['label']}** in `{e['unit']}`: "
+                  + ", ".join(f"{k} = {v:.4g}{_iv(e['intervals'].get(k))}" for k, v in e["parameters"].items())
+                  + (", " + ", ".join(f"{k} = {v:.4g} (set)" for k, v in e["fixed"].items()) if e["fixed"] else "")
+                  + f"; signature {', '.join(f'{x:.4g}' for x in e['signature_hz'])} Hz; explains "
+                  f"{100 * e['explained_fraction']:.0f} % of its residual in the fit window, "
+                  f"{100 * e['held_out_fraction']:.0f} % held out (dBIC {e['delta_bic']:+.1f}).")
+    if not rep["effects_added"]:
+        md.append("- none: no candidate paid for its parameters and passed every falsification test.")
+    md += ["", "## Parameters corrected (value [95 % interval])", ""]
+    md += [f"- `{u['unit']}.{u['parameter']}`: {u['before']:.4g} -> {u['after']:.4g}{_iv(u['interval'])} "
+           f"({u['reason']})" for u in rep["parameter_updates"]] or ["- none"]
+    md += ["", "## Candidates rejected", ""]
+    md += [f"- {r['label']}: {r['reason']}" for r in rep["rejected"]] or ["- none"]
+    md += ["", f"## Lines (record vs model, {unit})", "", "| f [Hz] | order | record | model before | model after |",
+           "|---|---|---|---|---|"]
+    for lb, la in zip(eb["lines"], ea["lines"], strict=True):
+        md.append(f"| {lb['freq_hz']:.3f} | {lb['order'] or 'fixed'} | {lb['measured']:.3g} | {lb['model']:.3g} "
+                  f"({lb['error_pct']:+.0f} %) | {la['model']:.3g} ({la['error_pct']:+.0f} %) |")
+    md += ["", "## Unexplained", ""]
+    for u in rep["unexplained"]:
+        if u["kind"] == "broadband":
+            md.append(f"- broadband {u['band_hz'][0]:.3g}-{u['band_hz'][1]:.3g} Hz, floor up to "
+                      f"{u['excess_db']:.1f} dB above the model: {u['note']}")
+        else:
+            md.append(f"- {u['freq_hz']:.3f} Hz, amplitude {u['amplitude']:.3g} {unit} (model {u['model']:.3g}), "
+                      f"{u['kind']}{' (' + u['order'] + ')' if u['order'] else ''}: {u['note']}")
+    if not rep["unexplained"]:
+        md.append("- nothing above the detection threshold")
+    if rep["notes"]:
+        md += ["", "## Notes", ""] + [f"- {n}" for n in rep["notes"]]
+    md += ["", f"Model runs: {rep['model_runs']} ({rep['simulated_s']:.0f} s simulated); "
+           f"alignment delay {1e3 * rep['alignment_delay_s']:.3f} ms.", ""]
+    Path(path).write_text("\n".join(md))
+
+
+def plot_correlation(cor: Correlator, rep: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    meas = cor.meas_full
+    ch = cor.primary
+    unit = "N" if ch.startswith("F") else "N.m"
+    f, a = amplitude_spectrum(meas[ch], cor.fs)
+    _, b = amplitude_spectrum(cor.baseline.model[ch], cor.fs)
+    _, c = amplitude_spectrum(cor.final.model[ch], cor.fs)
+    sel = (f > 0) & (f <= 0.5 * cor.fs)
+    files = []
+    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    for ax, m, title in ((axes[0], b, "before"), (axes[1], c, "after")):
+        ax.loglog(f[sel], a[sel] + 1e-16, lw=0.6, label="measured")
+        ax.loglog(f[sel], m[sel] + 1e-16, lw=0.6, label=f"model {title}", alpha=0.8)
+        ax.set_ylabel(f"{ch} amplitude [{unit}]")
+        ax.set_title(f"{rep['record']}: flat-top spectra, model {title} correlation")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[1].set_xlabel("frequency [Hz]")
+    fig.tight_layout()
+    p = out / "spectra_before_after.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    files.append(p)
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    resid = np.abs(a - b)
+    ax.loglog(f[sel], resid[sel] + 1e-16, lw=0.6, label="|measured - model| (before)")
+    fl = cor.win['full'].fl
+    thr = 10 ** (rep["detection"]["threshold_db_over_median_floor"] / 20)
+    ax.loglog(f[sel], fl[sel] * thr, "k--", lw=0.8, label="detection threshold")
+    for r in rep["detection"]["initial_residual_lines"][:15]:
+        ax.annotate(r["order"] or "fixed", (r["freq_hz"], r["amplitude"]), fontsize=7, rotation=45,
+                    textcoords="offset points", xytext=(2, 4))
+        ax.plot([r["freq_hz"]], [r["amplitude"]], "rv", ms=4)
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(f"{ch} residual amplitude [{unit}]")
+    ax.set_title("Residual lines detected before correlation, labelled with their drive order")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    p = out / "residual_lines.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    files.append(p)
+    return files

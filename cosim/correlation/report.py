@@ -1,0 +1,154 @@
+"""What a correlation reports: errors before and after, effects with intervals, what stays unexplained.
+
+Errors on the whole record (per channel):
+
+- ``log_spectral_distance_db``: RMS over the Welch bins of the band that carry signal (10x the
+  facility floor in record or model) of ``10 log10((P_model + P_facility) / P_record)``;
+- ``nrmse``: RMS(model - record) / RMS(record - mean), after alignment;
+- ``band_rms_error_db``: ``20 log10`` of the band-RMS ratio for the bands ``bands_hz``;
+- ``lines``: the strongest record lines and every line an added effect explains, record vs model.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..analysis import DEFAULT_BANDS, power_spectral_density
+from .spectral import complex_lines
+
+if TYPE_CHECKING:
+    from .loop import Correlator
+    from .residual import Evaluation
+
+
+def errors(cor: Correlator, ev: Evaluation, lines: list[float] | None = None) -> dict:
+    """Whole-record errors of a full-length evaluation ``ev`` (module docstring)."""
+    out = {}
+    white = cor.white_psd
+    for ch, d in cor.meas_full.items():
+        m = ev.model[ch]
+        fp, pd = power_spectral_density(d, cor.fs, resolution=0.5)
+        _, pm = power_spectral_density(m, cor.fs, resolution=0.5)
+        band = cor.in_band(fp)
+        pm_n = pm + white
+        sig = band & (np.maximum(pd, pm_n) > 10 * max(white, 1e-30))
+        if sig.sum() < 3:
+            sig = band
+        lsd = float(np.sqrt(np.mean((10 * np.log10((pm_n[sig] + 1e-30) / (pd[sig] + 1e-30))) ** 2)))
+        nrmse = float(np.sqrt(np.mean((m - d) ** 2)) / max(np.sqrt(np.mean((d - d.mean()) ** 2)), 1e-300))
+        bands, edges, pwr_d, pwr_m = [], [], [], []
+        df = fp[1] - fp[0]
+        for lo, hi in DEFAULT_BANDS:
+            hi = min(hi, 0.4 * cor.fs)
+            sel = (fp >= lo) & (fp < hi)
+            rd = math.sqrt(max(pd[sel].sum() * df, 1e-300))
+            rm = math.sqrt(max(pm_n[sel].sum() * df, 1e-300))
+            bands.append(float(20 * math.log10(rm / rd)))
+            edges.append([float(lo), float(hi)])
+            pwr_d.append(rd ** 2)
+            pwr_m.append(rm ** 2)
+        entry = {"log_spectral_distance_db": lsd, "nrmse": nrmse, "band_rms_error_db": bands, "bands_hz": edges,
+                 "band_record_power": pwr_d, "band_model_power": pwr_m}
+        if ch == cor.primary and lines is not None:
+            dl = np.abs(complex_lines(d, cor.fs, lines))
+            ml = np.abs(complex_lines(m, cor.fs, lines))
+            tol = cor.s.line_tol_bins * cor.fs / len(d)
+            entry["lines"] = [{"freq_hz": float(f), "measured": float(a), "model": float(b),
+                               "error_pct": float(100 * (b - a) / a) if a > 0 else None,
+                               "order": cor.drive.order_of(f, tol)} for f, a, b in zip(lines, dl, ml, strict=True)]
+        out[ch] = entry
+    return out
+
+
+def unexplained(cor: Correlator, after: Evaluation) -> list[dict]:
+    """Residual lines of the final model on the whole record, and its floor mismatch (broadband)."""
+    rejected = {}
+    for r in cor.rejected:
+        for f in r["signature_hz"][:1]:
+            rejected[round(f, 3)] = r
+    out = []
+    tol = cor.s.line_tol_bins * cor.win["full"].bin_hz
+    for r in cor.residual_lines(after, part="full"):
+        kind = "order" if r["order"] else "fixed"
+        why = next((v for f, v in rejected.items() if abs(f - r["freq_hz"]) <= max(tol, cor.tol_hz)), None)
+        if why is not None:
+            note = f"{why['label']} was fitted to it and rejected: {why['reason']}"
+        elif kind == "fixed":
+            note = "not a drive order: no candidate effect explains it (a facility or structural tone?)"
+        else:
+            note = f"order {r['order']} of the drive: no candidate paid for its parameters"
+        out.append({"freq_hz": r["freq_hz"], "amplitude": r["amplitude"], "model": r["model"], "kind": kind,
+                    "order": r["order"], "note": note})
+    band = cor.floor_excess_band(after, part="full")
+    if band is not None:
+        r = -cor.broadband_residuals(after, part="full")
+        pts = cor.broadband_points()
+        sel = (pts >= band[0]) & (pts <= band[1])
+        out.append({"freq_hz": float(np.sqrt(band[0] * band[1])), "band_hz": [band[0], band[1]],
+                    "amplitude": None, "model": None, "kind": "broadband", "order": None,
+                    "excess_db": float(r[sel].max()),
+                    "note": "the record's floor stands above the model's (with the facility noise) over this band; "
+                            "no parameter correction within its spread or noise effect with a signature of its own "
+                            "explains it (model-form mismatch)"})
+    return out
+
+
+def build(cor: Correlator) -> dict:
+    """The report (``correlation_report.json``); runs the final full-length comparison."""
+    before, after = cor.baseline, cor.final
+    w = cor.win["full"]
+    strong = cor.strong_lines("full", count=10)
+    line_set: list[float] = []
+    explained = [x for a in cor.accepted for x in a.proposal.signature]
+    for fr in sorted(strong + explained):
+        if not line_set or fr - line_set[-1] > cor.s.line_tol_bins * w.bin_hz:
+            line_set.append(float(fr))
+    effects_added, parameter_updates = [], []
+    for a in cor.accepted:
+        eff, fit = a.proposal.effect, a.fit
+        unit = cor.roles[eff.role]
+        iv = fit.intervals()
+        if a.proposal.update:
+            for name, v in fit.values.items():
+                parameter_updates.append({"unit": unit, "parameter": name, "before": cor.nominal(eff.role, name),
+                                          "after": v, "interval": iv.get(name), "reason": eff.description,
+                                          "label": eff.label(), "delta_bic": a.delta_bic,
+                                          "held_out_fraction": a.held_out_fraction})
+        else:
+            effects_added.append({"name": eff.name, "label": eff.label(), "unit": unit, "parameters": fit.values,
+                                  "intervals": iv, "signature_hz": [float(x) for x in a.proposal.signature],
+                                  "explained_fraction": a.explained_fraction, "held_out_fraction": a.held_out_fraction,
+                                  "delta_bic": a.delta_bic, "searched": a.proposal.searched,
+                                  "fixed": {k.split(".", 1)[1]: v for k, v in a.proposal.fixed.items()}})
+    floor_level = {ch: float(np.median(w.fl[cor.in_band(w.f)])) for ch in cor.meas_full} if cor.primary else {}
+    return {
+        "record": cor.rec.path.name,
+        "operating_point": {k: v for k, v in cor.op.as_dict().items()
+                            if k in ("mode", "microsteps", "peak_current", "step_rate", "direction", "temperature")},
+        "noise_floor": floor_level,
+        "error_before": errors(cor, before, line_set),
+        "effects_added": effects_added,
+        "parameter_updates": parameter_updates,
+        "error_after": errors(cor, after, line_set),
+        "unexplained": unexplained(cor, after),
+        "rejected": cor.rejected,
+        "notes": cor.notes,
+        "detection": {"false_alarm_probability": cor.s.alpha,
+                      "threshold_db_over_median_floor": 20 * math.log10(cor.s_threshold),
+                      "bins_tested": int(cor.in_band(cor.win["fit"].f).sum()), "band_hz": [cor.s.f_min, cor.f_hi],
+                      "initial_residual_lines": cor.initial_residual or []},
+        "drive_frequencies_hz": cor.drive.named(),
+        "alignment_delay_s": cor.delay,
+        "transfer_path_error": cor.transfer_eps,
+        "model_runs": cor.runner.runs,
+        "simulated_s": cor.runner.simulated_s,
+        "fit_window_s": cor.fit_n / cor.fs,
+        "held_out_s": (len(cor.t_full) - cor.fit_n) / cor.fs,
+        "scenario": str(cor.scenario_path),
+        "log": cor.log,
+        "units": {"frequency": "Hz", "amplitude": "N.m (Tz, Tx, Ty) or N (Fx, Fy, Fz)", "nrmse": "1",
+                  "log_spectral_distance_db": "dB", "band_rms_error_db": "dB", "alignment_delay_s": "s"},
+    }

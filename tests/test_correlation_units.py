@@ -1,0 +1,108 @@
+"""Unit tests of the correlation's building blocks: criteria, intervals, phase lock, bearing orders.
+
+Fast (no model runs): each asserts a statistical or analytic property with its tolerance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cosim.correlation import criteria, falsify
+from cosim.correlation.effects import BearingGeometry, TorqueHarmonic, catalogue, harmonic_orders
+from cosim.correlation.fit import complex_lstsq, interval, polar_std, transfer_error
+from cosim.correlation.spectral import complex_lines, detection_threshold, phase_coherence
+
+
+def test_look_elsewhere_is_bonferroni_on_the_deviance():
+    # the largest of M chi2(2) draws exceeds c + 2 ln M about as often as one draw exceeds c
+    rng = np.random.default_rng(1)
+    m, c, trials = 50, 6.0, 20000
+    single = np.mean(rng.chisquare(2, trials) > c)
+    best = np.mean(rng.chisquare(2, (trials, m)).max(axis=1) > c + criteria.look_elsewhere(m))
+    assert single == pytest.approx(math.exp(-c / 2), rel=0.1)
+    assert best == pytest.approx(single, rel=0.25)
+    assert criteria.look_elsewhere(1) == 0.0
+
+
+def test_bic_prefers_the_true_order():
+    rng = np.random.default_rng(2)
+    r_true = rng.normal(0, 1.0, 60)
+    # one more parameter that removes only noise must not pay: dBIC ~ ln(60) - chi2(1)
+    r_over = r_true * math.sqrt(1 - 1.0 / 60)
+    assert criteria.delta_bic(r_over, r_true, 1, 0) > 0
+
+
+def test_complex_lstsq_intervals_cover_the_truth():
+    """95 % intervals from the residual: coverage 0.95 +- 3 binomial sigmas over 400 fits."""
+    rng = np.random.default_rng(3)
+    jac = np.array([[1.0 + 0.5j, 0.2], [0.3j, 1.0 - 0.2j], [0.5, 0.4 + 0.1j], [0.1 - 0.3j, 0.7]])
+    theta = np.array([0.8, -0.3])
+    hits, n = 0, 400
+    for _ in range(n):
+        noise = rng.normal(0, 0.05, 4) + 1j * rng.normal(0, 0.05, 4)
+        lf = complex_lstsq(jac, jac @ theta + noise)
+        iv = interval(lf.dtheta[0], math.sqrt(lf.cov[0, 0]), lf.dof)
+        hits += iv[0] <= theta[0] <= iv[1]
+    sigma = math.sqrt(0.95 * 0.05 / n)
+    assert abs(hits / n - 0.95) < 3 * sigma + 0.01
+
+
+def test_polar_std_matches_monte_carlo():
+    rng = np.random.default_rng(4)
+    c, s, sd = 0.03, 0.04, 1e-3
+    draws = rng.normal([c, s], sd, (20000, 2))
+    sa, sp = polar_std(c, s, np.eye(2) * sd ** 2)
+    assert np.std(np.hypot(draws[:, 0], draws[:, 1])) == pytest.approx(sa, rel=0.05)
+    assert np.std(np.arctan2(draws[:, 1], draws[:, 0])) == pytest.approx(sp, rel=0.05)
+
+
+def test_transfer_error_ignores_lines_the_model_lacks():
+    d = np.array([1.0, 0.5, 0.2, 0.1])
+    m = np.array([1.1, 0.45, 1e-9, 0.11])  # the third line is missing from the model
+    e = transfer_error(d, m, np.full(4, 1e-3))
+    assert e == pytest.approx(math.sqrt(np.mean(np.log([1.1, 0.9, 1.1]) ** 2)), rel=1e-9)
+
+
+def test_phase_coherence_tells_a_locked_line_from_a_drifting_tone():
+    fs, seg = 2000.0, 4000
+    t = np.arange(4 * seg) / fs
+    locked = 1e-3 * np.cos(2 * np.pi * 12.5 * t + 0.3)
+    tone = 1e-3 * np.cos(2 * np.pi * (12.5 + 0.15) * t + 0.3)  # 0.15 Hz off: 0.3 bins of a 2 s segment
+    for x, expect_locked in ((locked, True), (tone, False)):
+        z = [complex_lines(x[k * seg:(k + 1) * seg], fs, [12.5], k * seg / fs) for k in range(4)]
+        coh = phase_coherence(z)
+        assert (coh > 0.99) if expect_locked else (coh < 0.8), coh
+
+
+def test_detection_threshold_false_alarm_rate():
+    # Rayleigh bins over their median: exceed x with probability exp(-ln2 x^2)
+    rng = np.random.default_rng(5)
+    n, alpha = 10000, 0.05
+    thr = detection_threshold(n, alpha)
+    false = 0
+    for _ in range(200):
+        a = np.abs(rng.normal(size=n) + 1j * rng.normal(size=n))
+        false += bool(np.any(a > thr * np.median(a)))
+    assert false / 200 <= alpha + 3 * math.sqrt(alpha * (1 - alpha) / 200)
+
+
+def test_bearing_orders_follow_the_geometry():
+    g = BearingGeometry(balls=11, ball_to_pitch=0.2, harmonics=1)
+    orders = dict(g.orders())
+    assert orders["BPFO"] == pytest.approx(4.4) and orders["BPFI"] == pytest.approx(6.6)
+    assert orders["FTF"] == pytest.approx(0.4) and orders["BSF"] == pytest.approx(2.4)
+
+
+def test_out_of_bounds_names_the_parameter():
+    msg = falsify.out_of_bounds(TorqueHarmonic(4).bounds(None), {"torque_harmonic_4": 0.27})
+    assert msg and "torque_harmonic_4 = 0.27" in msg
+    assert falsify.out_of_bounds(TorqueHarmonic(4).bounds(None), {"torque_harmonic_4": 0.04}) is None
+
+
+def test_catalogue_labels_are_unique_and_harmonic_orders_follow_the_coil_symmetry():
+    labels = [e.label() for e in catalogue()]
+    assert len(labels) == len(set(labels))
+    assert harmonic_orders(3) == (4,) and harmonic_orders(5) == (4,) and harmonic_orders(4) == (3, 5)
