@@ -121,14 +121,17 @@ def plan(seed: int = 2026) -> list[dict]:
                 dac_full_scale_convention=str(rng.choice(["2^n-1", "2^n"])),
                 damping_law=str(rng.choice(["viscous", "loss_factor"])),
                 integrator=str(rng.choice(["rk4", "rk2"])), rate_hz=float(rng.choice([20000.0, 40000.0])),
+                pi_form=str(rng.choice(["velocity", "positional"])), stribeck_exponent=float(rng.uniform(1.0, 2.0)),
                 anti_alias=str(rng.choice(["causal", "zero_phase"])))
+            # DAC rounding stays "round": truncation or an offset-binary DAC *is* a phase-current offset
+            # of LSB/2 (0.24 mA), which a correct loop would find on a "clean" record
             duration = 6.0
             tones = []
             if kind in ("tone", "tone_near_order"):
                 bin_hz = 1.0 / (2 * duration / 3)  # of the fit window (two thirds of the record)
-                tones.append(random_tone(rng, 3.0, 700.0, rate, mu, kind == "tone_near_order", bin_hz))
+                tones.append(random_tone(rng, 3.0, 480.0, rate, mu, kind == "tone_near_order", bin_hz))
             elif rng.uniform() < 0.3:  # a tone next to a real effect, too
-                tones.append(random_tone(rng, 3.0, 700.0, rate, mu, False, 0.25))
+                tones.append(random_tone(rng, 3.0, 480.0, rate, mu, False, 0.25))
             cases.append({"index": len(cases), "kind": kind, "mode": mode, "microsteps": mu, "peak_current": ipk,
                           "step_rate": rate, "hidden": hidden, "mount": mount, "off_nominal": off,
                           "choices": asdict(choices), "tones": tones, "duration": duration,
