@@ -6,7 +6,7 @@
     python build_fmus.py --out DIR
 
 Each unit is packaged by pythonfmu, then its modelDescription is post-processed
-(DESIGN.md sections 1 and 8): a ``unit`` on every Real with matching UnitDefinitions,
+(docs/architecture.md sections 1 and 8): a ``unit`` on every Real with matching UnitDefinitions,
 output dependencies (direct feed-through), ``canGetAndSetFMUstate``, a GUID and
 generation date derived from the content (running twice gives byte-identical FMUs), and
 module names made unique per source version.  Every FMU is then checked with

@@ -1,4 +1,4 @@
-"""Command line: ``cosim run | analyze`` (DESIGN.md section 6).
+"""Command line: ``cosim run | analyze`` (docs/architecture.md section 6).
 
 Bad input exits with status 2 and one line ``error: ...`` naming the file, line, unit or
 variable; a unit failure at run time writes what was recorded and exits with status 1;

@@ -10,7 +10,7 @@ For a system integrator's spacecraft model the whole scenario becomes one FMU:
 
 Our units are pure standard-library Python (``SadaSlave`` subclasses), so the composite is a
 pythonfmu FMU whose script embeds the unit modules taken from the scenario's own FMUs
-(``resources/*.py``, hash-versioned names, DESIGN.md section 8) and steps them in-process with
+(``resources/*.py``, hash-versioned names, docs/architecture.md section 8) and steps them in-process with
 *exactly* the sequence of :class:`cosim.master.Master`: the same initialisation (parameters,
 exit of initialisation in declaration order, feed-through passes until consistent), the same
 Gauss-Seidel or Jacobi order, feed-through refresh, connection factor/offset arithmetic,
@@ -345,7 +345,7 @@ def composite_config(sc: Scenario) -> tuple[dict, dict[str, bytes]]:
         for fname, code in pyfiles.items():
             if fname in files and files[fname] != code:
                 raise InputError(f"export-fmu: two units bundle different {fname}; give every module a unique, "
-                                 "versioned name (DESIGN.md section 8)", file=str(u.path))
+                                 "versioned name (docs/architecture.md section 8)", file=str(u.path))
             files[fname] = code
         modules[n] = (module, md.coSimulation.modelIdentifier)
         outs = [v.name for v in u.variables.values() if v.causality == "output" and v.type == "Real"]

@@ -1,4 +1,4 @@
-"""Designs of experiments: ``cosim doe DOE.toml -o DIR`` (DESIGN.md sections 1.3 and 6; docs/doe.md).
+"""Designs of experiments: ``cosim doe DOE.toml -o DIR`` (docs/architecture.md sections 1.3 and 6; docs/doe.md).
 
 A DoE file names a base scenario, overrides applied to every run, factors (``unit.parameter``
 with levels, a range, or a distribution) and a design:
@@ -326,7 +326,7 @@ def load_doe(path: str | Path) -> DoeSpec:
 
 
 # --------------------------------------------------------------------------------------------
-# Parameter spreads (uncertainty of every parameter, DESIGN.md section 4)
+# Parameter spreads (uncertainty of every parameter, docs/architecture.md section 4)
 # --------------------------------------------------------------------------------------------
 def _spread_comments(text: str, section: str | None) -> dict[str, float]:
     """``{key: spread}`` of the ``key = value  # ... spread X`` lines of one TOML section."""

@@ -1,6 +1,6 @@
 """Execution: the clock and the step loop, with pluggable algorithms and observers.
 
-Algorithms (how one macro step is taken; DESIGN.md section 2):
+Algorithms (how one macro step is taken; docs/architecture.md section 2):
 
 - ``jacobi``: every unit steps from the same communication point with the inputs of that
   point, then all outputs are exchanged.
@@ -74,7 +74,7 @@ def bond_energies(has_pos, eff_held, pos0, pos1, flow, down_flow, eff0, eff1, h:
 
 
 class _BondMonitor:
-    """Power-bond monitor (DESIGN.md section 3), vectorised over all bonds.
+    """Power-bond monitor (docs/architecture.md section 3), vectorised over all bonds.
 
     Energy the upstream side sees over a step: its held effort input (torque, current) times
     its own displacement (angle change; for electrical bonds flow * h).  Energy the downstream
@@ -522,7 +522,7 @@ class Master:
                     iterations += step_fn(t, h, k)
                 if not math.isfinite(self.Y.sum()):  # NaN/Inf guard: one reduction per step
                     check_all_outputs(self.units.values())  # names the unit where it started
-                # power-bond monitor (DESIGN.md section 3): energy each side sees over the step
+                # power-bond monitor (docs/architecture.md section 3): energy each side sees over the step
                 full = False
                 if batch is not None:
                     full = batch.capture()

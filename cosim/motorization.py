@@ -34,7 +34,7 @@ Source (read in the standard's text, clause 4.7.5.3.1 "Motorization factors", Ta
 What this module computes from a scenario (every torque reflected to the motor shaft through the
 Harmonic Drive ratio N, so output-side torques count 1/N):
 
-- **available torque** ``T``: the minimum motor torque of the drive law, with the DESIGN.md
+- **available torque** ``T``: the minimum motor torque of the drive law, with the docs/architecture.md
   saturation law ``i_eff = i_sat tanh(i / i_sat)``::
 
       T = Km_min * i_sat * tanh(I_min / i_sat) - Td_max

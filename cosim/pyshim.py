@@ -1,4 +1,4 @@
-"""Make a pythonfmu FMU load in a host that is not a Python program (DESIGN.md section 7).
+"""Make a pythonfmu FMU load in a host that is not a Python program (docs/architecture.md section 7).
 
 A pythonfmu binary (``binaries/linux64/<id>.so``) leaves every CPython symbol undefined and
 expects the host process to provide them.  A Python host (fmpy, this platform) does; a C++

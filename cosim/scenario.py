@@ -1,4 +1,4 @@
-"""Scenario files (TOML, DESIGN.md section 5): loading, validation, line-numbered errors.
+"""Scenario files (TOML, docs/architecture.md section 5): loading, validation, line-numbered errors.
 
 A scenario is::
 
@@ -45,7 +45,7 @@ MAX_FILE_BYTES = 16 * 1024 * 1024
 TOP_KEYS = {"experiment", "units", "connections", "bonds", "record", "analysis", "title", "description",
             "metadata"}
 BOND_KEYS = {"from", "to", "kind", "description"}
-# A [[bonds]] entry expands into the connections of DESIGN.md section 3:
+# A [[bonds]] entry expands into the connections of docs/architecture.md section 3:
 # shaft: motion forward, torque backward; coils: voltage forward, current backward.
 BOND_PORTS = {
     "shaft": (("shaft_out_phi", "shaft_in_phi", True), ("shaft_out_w", "shaft_in_w", True),

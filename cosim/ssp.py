@@ -1,4 +1,4 @@
-"""SSP 1.0 export and import of scenarios (DESIGN.md sections 5-7, docs/interoperability.md).
+"""SSP 1.0 export and import of scenarios (docs/architecture.md sections 5-7, docs/interoperability.md).
 
 Export (:func:`export_ssp`) writes one ``.ssp`` archive::
 

@@ -5,7 +5,7 @@ connections join an output to an input of the same type; units match, or the con
 declares a linear transformation (``factor``/``offset``); every input is connected or has
 a start value; parameters exist and are parameters.  From the model descriptions' output
 dependencies it finds direct feed-through, orders the feed-through graph, reports
-algebraic loops, derives a Gauss-Seidel order, and recognises the power bonds of DESIGN.md
+algebraic loops, derives a Gauss-Seidel order, and recognises the power bonds of docs/architecture.md
 section 3 (shaft motion forward / torque backward, coil voltage forward / current backward).
 """
 

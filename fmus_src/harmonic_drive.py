@@ -1,4 +1,4 @@
-"""HarmonicDrive: compliant, lossy 1:N gear (Taghirad & Belanger 1998, DESIGN.md section 4).
+"""HarmonicDrive: compliant, lossy 1:N gear (Taghirad & Belanger 1998, docs/architecture.md section 4).
 
 Wave generator (WG) motion is imposed by the motor (held over the step), the output body
 (flexspline + output flange + rigidly attached load, inertia J_o) is integrated:

@@ -1,4 +1,4 @@
-"""InterfaceLoads: loads at the SADM mounting flange (DESIGN.md sections 3 and 4).
+"""InterfaceLoads: loads at the SADM mounting flange (docs/architecture.md sections 3 and 4).
 
 Each output is the sum of the housing loads of up to six units (unconnected slots stay 0):
 

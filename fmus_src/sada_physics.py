@@ -2,7 +2,7 @@
 
 This module is bundled into every FMU.  ``build_fmus.py`` renames it to
 ``sada_physics_<hash>`` inside each archive so that FMUs built from different versions of
-it never share a ``sys.modules`` entry (DESIGN.md section 8).
+it never share a ``sys.modules`` entry (docs/architecture.md section 8).
 
 Contents
 --------

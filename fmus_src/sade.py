@@ -1,4 +1,4 @@
-"""Sade: Solar Array Drive Electronics (paper "Drive Electronics" and Eq. 3, DESIGN.md section 4).
+"""Sade: Solar Array Drive Electronics (paper "Drive Electronics" and Eq. 3, docs/architecture.md section 4).
 
 Three control modes, all evaluated at the controller sample instants t_s = k / controller_rate
 (integer k, no accumulated float drift):

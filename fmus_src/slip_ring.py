@@ -1,4 +1,4 @@
-"""SlipRing: massless brush friction on the output shaft (DESIGN.md section 4).
+"""SlipRing: massless brush friction on the output shaft (docs/architecture.md section 4).
 
 The slip ring passes the Harmonic Drive output motion rigidly to the solar array and adds
 the brush friction torque F to the torque the upstream side must deliver:

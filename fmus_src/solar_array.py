@@ -1,4 +1,4 @@
-"""SolarArray: flexible appendage, first torsional mode clamped at the root (DESIGN.md section 4).
+"""SolarArray: flexible appendage, first torsional mode clamped at the root (docs/architecture.md section 4).
 
 The root (hub) moves with the shaft; the modal body (inertia J, angle phi_m, speed w_m) hangs
 on a torsional spring k and damper c from the root:
@@ -34,7 +34,7 @@ from pythonfmu.enums import Fmi2Status
 from sada_physics import SadaSlave
 
 TWO_PI = 2.0 * math.pi
-COUPLING_LIMIT = 0.1  # DESIGN.md section 4: coupling frequency of a bond below 0.1 / H
+COUPLING_LIMIT = 0.1  # docs/architecture.md section 4: coupling frequency of a bond below 0.1 / H
 
 
 class SolarArray(SadaSlave):

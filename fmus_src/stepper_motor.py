@@ -1,4 +1,4 @@
-"""StepperMotor: 2-phase hybrid stepper (paper Eq. 1-2, DESIGN.md section 4).
+"""StepperMotor: 2-phase hybrid stepper (paper Eq. 1-2, docs/architecture.md section 4).
 
     Jr w' = T_em - bm w - T_h - tau_load                        (Eq. 1)
     T_em  = Km [ i1e f1(Nr phi) + i2e f2(Nr phi) ] - Td sin(4 Nr phi + detent_phase)

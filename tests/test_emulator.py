@@ -263,14 +263,15 @@ def test_parameters_from_the_toml_and_key_errors():
 
 
 def test_emulator_does_not_import_the_fmu_stack():
-    """The emulator's own modules import none of fmus_src, pythonfmu, fmpy, cosim.master (only the
-    dataclasses of model_records)."""
+    """The emulator's own modules, and the record format they write through, import none of fmus_src,
+    pythonfmu, fmpy, cosim.master (nor the FMU-based generator)."""
     here = Path(emu.__file__).parent
-    for name in ("emulator.py", "emulator_core.py"):
+    for name in ("emulator.py", "emulator_core.py", "record_io.py"):
         tree = ast.parse((here / name).read_text())
         mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         mods |= {("." * n.level) + (n.module or "") for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
-        bad = {m for m in mods if any(s in m for s in ("fmus_src", "pythonfmu", "fmpy", "master", "sada_physics"))}
+        bad = {m for m in mods if any(s in m for s in ("fmus_src", "pythonfmu", "fmpy", "master", "sada_physics",
+                                                      "model_records"))}
         assert not bad, (name, bad)
 
 

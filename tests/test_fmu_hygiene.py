@@ -1,4 +1,4 @@
-"""FMU hygiene for every unit of ``build_fmus.UNITS`` (DESIGN.md sections 1 and 8).
+"""FMU hygiene for every unit of ``build_fmus.UNITS`` (docs/architecture.md sections 1 and 8).
 
 Per unit: fmpy validation, modelDescription contents (units, descriptions, initial=exact
 outputs, DefaultExperiment, canGetAndSetFMUstate), bundled modules (versioned, unique, only

@@ -1,4 +1,4 @@
-"""StepperMotor FMU against analytic results (paper Eq. 1-2, DESIGN.md section 4).
+"""StepperMotor FMU against analytic results (paper Eq. 1-2, docs/architecture.md section 4).
 
 Every test drives the built FMU through fmpy (``UnitDriver``) and compares with a closed
 form.  "Held rotor" means ``rotor_inertia = 1e6 kg.m2``: the rotor then moves by less than
@@ -90,12 +90,12 @@ def held_rotor(motor, x: float, v1: float = 0.0, v2: float = 0.0, **params) -> U
 
 
 def i_eff(i: float, isat: float) -> float:
-    """Torque saturation law of DESIGN.md section 4."""
+    """Torque saturation law of docs/architecture.md section 4."""
     return isat * math.tanh(i / isat) if isat > 0.0 else i
 
 
 def t_em_ref(phi, i1, i2, km=KM, isat=ISAT, td=TD, detent_phase=0.0):
-    """Eq. of DESIGN.md section 4 (no harmonics)."""
+    """Eq. of docs/architecture.md section 4 (no harmonics)."""
     x = NR * phi
     return (-km * i_eff(i1, isat) * math.sin(x) + km * i_eff(i2, isat) * math.cos(x)
             - td * math.sin(4.0 * x + detent_phase))

@@ -3,9 +3,9 @@
 A monolithic model of the breadboard (SADE drive electronics -> 2-phase hybrid stepper -> Harmonic
 Drive 1:160 with compliant flexspline and output body + rigid dummy inertia -> slip ring), written
 independently of the FMUs (it imports none of ``fmus_src``, pythonfmu, fmpy or ``cosim.master``;
-only the dataclasses :class:`TestPoint` and :class:`Facility` come from ``model_records``, whose
-module imports the co-simulation stack).  It is the same physical system as the FMU model (paper
-Eq. 1-3, Taghirad & Belanger's Harmonic Drive) with different modelling choices wherever the
+only the dataclasses :class:`TestPoint` and :class:`Facility` and the record writer come from
+``record_io``, which imports nothing of the co-simulation stack).  It is the same physical system
+as the FMU model (paper Eq. 1-3, Taghirad & Belanger's Harmonic Drive) with different modelling choices wherever the
 datasheet leaves room (:class:`ModellingChoices`).  Records go through a facility (mount, tones,
 anti-alias filter, sampling, sensor noise) and are written in the measured format with the same
 sidecar as :func:`cosim.testbench.make_record`, which says nothing of the effects or choices.
@@ -135,7 +135,7 @@ from scipy import signal
 import cosim
 
 from . import emulator_core
-from .model_records import Facility, TestPoint
+from .record_io import Facility, TestPoint, write_record
 
 PARAMS_FILE = Path(cosim.__file__).resolve().parents[1] / "scenarios" / "params" / "septa24_nominal.toml"
 SECTIONS = {"sade": "sade", "motor": "motor", "hd": "harmonic_drive", "slip_ring": "slip_ring"}
@@ -456,38 +456,5 @@ def emulate_record(stem, point: TestPoint | None = None, hidden: dict | None = N
     tr = np.arange(n) / fs
     y = np.interp(point.drive_time + tr, t, y)
     y = y + np.random.default_rng([seed, facility.seed]).normal(0.0, facility.noise_rms, n)
-    _write(stem, point, facility, tr, y)
-    return stem.with_suffix(".csv")
+    return write_record(stem, point, facility, tr, y)
 
-
-def _write(stem: Path, point: TestPoint, facility: Facility, tr: np.ndarray, y: np.ndarray) -> None:
-    """CSV and sidecar exactly as ``model_records.make_record`` writes them."""
-    microsteps = point.microsteps if point.mode == "microstep" else 1
-    with open(stem.with_suffix(".csv"), "w") as fh:
-        fh.write("time,Tz\n")
-        for ti, yi in zip(tr, y, strict=True):
-            fh.write(f"{ti:.6f},{yi:.6e}\n")
-    side = f"""# Synthetic micro-vibration record (cosim.testbench).
-[test]
-description = "{point.description}"
-configuration = "{point.configuration}"
-channels = {{ Tz = "N.m" }}
-sampling_rate = {facility.sampling_rate!r}
-drive_time_at_first_sample = {point.drive_time!r}
-axis = "z"
-
-[operating_point]
-mode = "{point.mode}"
-microsteps = {microsteps}
-peak_current = {point.peak_current!r}
-step_rate = {point.step_rate!r}
-direction = {point.direction}
-temperature = {point.temperature!r}
-
-[load]
-dummy_inertia = {point.dummy_inertia!r}
-
-[facility]
-torque_noise_floor = {facility.noise_rms!r}
-"""
-    stem.with_suffix(".toml").write_text(side)

@@ -13,7 +13,6 @@ point, load, facility noise), and says nothing of the effects.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,37 +22,7 @@ from ..correlation import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operatin
 from ..errors import InputError
 from ..master import run_scenario
 from ..scenario import load_scenario
-
-
-@dataclass
-class Facility:
-    """The test facility: sensor noise, mount/dynamometer resonance, anti-alias filter."""
-
-    sampling_rate: float = 2000.0
-    noise_rms: float = 1.0e-4         # N.m, white sensor noise (the datasheet's torque floor)
-    mount_frequency: float = 0.0      # Hz, 0: no mount resonance
-    mount_damping: float = 0.05
-    anti_alias_hz: float = 0.0        # Hz, 4th-order Butterworth; 0: 0.4 x sampling rate
-    seed: int = 7
-
-
-@dataclass
-class TestPoint:
-    """Operating point and timing of a synthetic record."""
-
-    __test__ = False  # not a pytest test class
-    mode: str = "microstep"
-    microsteps: int = 16
-    peak_current: float = 0.4
-    step_rate: float = 50.0
-    direction: int = 1
-    temperature: float = 20.0
-    dummy_inertia: float = 0.5
-    drive_time: float = 1.0
-    duration: float = 3.0
-    configuration: str = "breadboard"
-    description: str = "synthetic record from the platform's test bench"
-    extra: dict = field(default_factory=dict)
+from .record_io import Facility, TestPoint, write_record
 
 
 def nominal_value(sc, unit: str, name: str) -> float:
@@ -124,33 +93,4 @@ def make_record(stem: str | Path, point: TestPoint | None = None, hidden: dict |
     y = np.interp(point.drive_time + tr, t, xf)
     rng = np.random.default_rng(facility.seed)
     y = y + rng.normal(0.0, facility.noise_rms, n)
-    csv = stem.with_suffix(".csv")
-    with open(csv, "w") as fh:
-        fh.write("time,Tz\n")
-        for ti, yi in zip(tr, y, strict=True):
-            fh.write(f"{ti:.6f},{yi:.6e}\n")
-    side = f"""# Synthetic micro-vibration record (cosim.testbench).
-[test]
-description = "{point.description}"
-configuration = "{point.configuration}"
-channels = {{ Tz = "N.m" }}
-sampling_rate = {facility.sampling_rate!r}
-drive_time_at_first_sample = {point.drive_time!r}
-axis = "z"
-
-[operating_point]
-mode = "{point.mode}"
-microsteps = {op.microsteps}
-peak_current = {point.peak_current!r}
-step_rate = {point.step_rate!r}
-direction = {point.direction}
-temperature = {point.temperature!r}
-
-[load]
-dummy_inertia = {point.dummy_inertia!r}
-
-[facility]
-torque_noise_floor = {facility.noise_rms!r}
-"""
-    stem.with_suffix(".toml").write_text(side)
-    return csv
+    return write_record(stem, point, facility, tr, y)
