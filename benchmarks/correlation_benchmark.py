@@ -45,8 +45,10 @@ OPERATING_POINTS = [  # (mode, microsteps, peak current A, full steps/s)
 ]
 # what each record of an operating point holds; the last kind rotates with the operating point
 KINDS = ["clean", "tone", "phase_current_offset", "phase_gain_imbalance", "torque_harmonic"]
-ROTATING = ["kinematic_error", "mount_resonance", "detent_torque", "tone_near_order", "slip_ring_noise",
-            "kinematic_error", "mount_resonance"]
+ROTATING = ["mount_resonance", "detent_torque", "tone_near_order", "kinematic_error", "slip_ring_noise",
+            "tone_near_order", "kinematic_error"]
+# kinematic errors sit at n f_wg (0.5-1.2 Hz here): their records hold enough wave-generator turns
+DURATION = {"kinematic_error": 10.0}
 SADE_EFFECTS = {"phase_current_offset", "phase_gain_imbalance"}  # no current loop in the voltage mode
 OFF_NOMINAL = ("hd.stiffness", "motor.detent_torque", "motor.resistance", "hd.output_bearing_coulomb",
                "slip_ring.coulomb", "motor.torque_constant")
@@ -64,8 +66,8 @@ def drive_orders(step_rate: float, microsteps: int) -> list[float]:
 def random_tone(rng, f_lo: float, f_hi: float, step_rate: float, microsteps: int, near: bool, bin_hz: float):
     orders = drive_orders(step_rate, microsteps)
     amp = float(rng.uniform(6e-4, 3e-3))
-    if near:  # within a line-width of a drive order: tracing matches it, falsification must not
-        n = int(rng.integers(5, 20))
+    if near:  # within a line-width of the first line of an effect's signature (f_e, 2 f_e, 3 f_e): tracing
+        n = int(rng.choice([1, 2, 3]))  # matches it to an effect, the falsification tests must not keep it
         f = n * step_rate / 4 + float(rng.choice([-1, 1])) * float(rng.uniform(0.4, 1.0)) * bin_hz
         return (f, amp, float(rng.uniform(0, 2 * math.pi)))
     while True:
@@ -106,7 +108,7 @@ def plan(seed: int = 2026) -> list[dict]:
     for i, (mode, mu, ipk, rate) in enumerate(OPERATING_POINTS):
         for kind in KINDS + [ROTATING[i]]:
             if mode == "fullstep_voltage" and kind in SADE_EFFECTS:
-                kind = "detent_torque" if kind == "phase_current_offset" else "kinematic_error"
+                kind = "detent_torque" if kind == "phase_current_offset" else "mount_resonance"
             hidden, mount = hidden_for(kind, rng, ipk, rate)
             if kind == "detent_torque":
                 off = {k: 1.0 for k in OFF_NOMINAL if k != "motor.detent_torque"}
@@ -125,7 +127,7 @@ def plan(seed: int = 2026) -> list[dict]:
                 anti_alias=str(rng.choice(["causal", "zero_phase"])))
             # DAC rounding stays "round": truncation or an offset-binary DAC *is* a phase-current offset
             # of LSB/2 (0.24 mA), which a correct loop would find on a "clean" record
-            duration = 6.0
+            duration = DURATION.get(kind, 6.0)
             tones = []
             if kind in ("tone", "tone_near_order"):
                 bin_hz = 1.0 / (2 * duration / 3)  # of the fit window (two thirds of the record)
@@ -150,6 +152,21 @@ def truth(case: dict) -> dict[str, dict]:
     if case["mount"]:
         out["mount_resonance"] = {"mount_frequency": case["mount"]["mount_frequency"]}
     return out
+
+
+NOMINAL = {"motor.detent_torque": 0.01, "hd.stiffness": 1.4e4, "hd.structural_damping": 5.0}
+UPDATE_KEYS = {"detent_torque": "motor.detent_torque", "stiffness": "hd.stiffness",
+               "structural_damping": "hd.structural_damping"}
+
+
+def true_hardware(case: dict, parameter: str) -> float | None:
+    """The emulated hardware's value of a parameter the loop may correct (nominal x off-nominal factor)."""
+    key = UPDATE_KEYS.get(parameter)
+    if key is None:
+        return None
+    if key in case["hidden"]:
+        return case["hidden"][key]
+    return NOMINAL[key] * case["off_nominal"].get(key, 1.0)
 
 
 def run_case(case: dict, folder: Path, workers: int) -> dict:
@@ -194,6 +211,15 @@ def score(case: dict, rep: dict) -> dict:
         out["effects"][eff] = r
     out["false"] = [n for n in added if n not in true]
     out["updates"] = [u["parameter"] for u in rep["parameter_updates"]]
+    out["update_checks"] = []
+    for u in rep["parameter_updates"]:
+        tv = true_hardware(case, u["parameter"])
+        if tv is None or u["parameter"] in {p for d in true.values() for p in d}:
+            continue
+        iv = u["interval"]
+        out["update_checks"].append({"parameter": u["parameter"], "true": tv, "before": u["before"],
+                                     "after": u["after"], "closer": abs(u["after"] - tv) < abs(u["before"] - tv),
+                                     "covered": iv is not None and min(iv) <= tv <= max(iv)})
     for f, amp, _ in case["tones"]:
         fitted = any(abs(f - s) < 0.5 for e in rep["effects_added"] for s in e["signature_hz"])
         listed = any(u["freq_hz"] is not None and abs(u["freq_hz"] - f) < 0.5 and u["kind"] != "broadband"
@@ -228,6 +254,7 @@ def table(scores: list[dict]) -> str:
     tones = [t for s in scores for t in s["tones"]]
     ok_tones = sum(t["unexplained"] and not t["fitted"] for t in tones)
     clean = [s for s in scores if s["kind"] in ("clean", "tone", "tone_near_order")]
+    ups = [c for s in scores for c in s["update_checks"]]
     lines += ["", f"- records: {nrec} over {len({s['op'] for s in scores})} operating points",
               f"- records with a false effect added: {len(false)} ({100 * len(false) / max(nrec, 1):.1f} %, target "
               "<= 5 %): " + (", ".join(f"#{s['index']} {s['kind']} -> {'+'.join(s['false'])}" for s in false)
@@ -238,6 +265,8 @@ def table(scores: list[dict]) -> str:
               f"({100 * ok_tones / max(len(tones), 1):.0f} %, target >= 95 %)",
               "- parameter updates made: " + (", ".join(f"#{s['index']} {'+'.join(s['updates'])}" for s in scores
                                                           if s["updates"]) or "none"),
+              f"- parameter updates that moved toward the hardware's true value: {sum(c['closer'] for c in ups)} of "
+              f"{len(ups)}; true value inside the interval: {sum(c['covered'] for c in ups)} of {len(ups)}",
               f"- median log-spectral distance before -> after: {np.median([s['lsd_db'][0] for s in scores]):.2f} -> "
               f"{np.median([s['lsd_db'][1] for s in scores]):.2f} dB; records where it got worse: "
               f"{sum(s['lsd_db'][1] > s['lsd_db'][0] + 0.25 for s in scores)}"]

@@ -137,7 +137,8 @@ def cmd_correlate(args) -> int:
                         bic_threshold=args.bic_threshold, f_max=args.f_max, bearing=geometry)
     t0 = time.perf_counter()
     rep = correlate(args.record, args.output, scenario=args.scenario, fmu_dir=args.fmu_dir, settings=settings,
-                    figures=not args.no_figures)
+                    figures=not args.no_figures,
+                    echo=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)))
     ch = next(iter(rep["error_before"]))
     eb, ea = rep["error_before"][ch], rep["error_after"][ch]
     print(f"{rep['record']}: {len(rep['effects_added'])} effect(s) added, {len(rep['parameter_updates'])} "
@@ -260,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--bearing", help="wave-generator bearing geometry BALLS,D_BALL/D_PITCH[,CONTACT_DEG] that "
                    "bounds the orders a bearing ripple may take (default 11,0.2,0)")
     c.add_argument("--no-figures", action="store_true")
+    c.add_argument("--no-progress", action="store_true", help="do not print the loop's steps as they happen")
     c.set_defaults(func=cmd_correlate)
 
     d = sub.add_parser("doe", help="run a design of experiments (process pool or dask cluster)")

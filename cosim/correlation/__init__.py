@@ -28,15 +28,18 @@ from .spectral import complex_lines, detection_threshold
 
 
 def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path | None = None,
-              fmu_dir: str | Path | None = None, settings: Settings | None = None, figures: bool = True) -> dict:
+              fmu_dir: str | Path | None = None, settings: Settings | None = None, figures: bool = True,
+              echo=None) -> dict:
     """Run the whole procedure and write the report, scenario and figures into ``out_dir``.
 
+    ``echo``: a callable that receives each step of the loop as it happens (progress).
     Returns the report (the content of ``correlation_report.json``).
     """
     rec = read_record(record_path, require_sidecar=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cor = Correlator(rec, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
+    cor.echo = echo
     try:
         cor.run()
         rep = build(cor)

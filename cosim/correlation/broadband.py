@@ -24,6 +24,7 @@ LOG_STEPS = {"stiffness": math.log(1.05), "structural_damping": math.log(1.25)}
 # datasheet spreads as bounds, factors on the nominal value: stiffness 2 sigma of its 10 % spread;
 # flexspline damping is not on the datasheet: a factor of 2 either way
 SPREAD_BOUNDS = {"stiffness": (0.8, 1.2), "structural_damping": (0.5, 2.0)}
+MOUNT_PHASE_RMS = 0.8  # rad: rms phase residual of the lines a mount may leave
 
 
 def mount_response(f, fn: float, zeta: float) -> np.ndarray:
@@ -37,9 +38,11 @@ class MountResonance(Effect):
     description = ("second-order mount / dynamometer resonance between SADM and sensor: shapes every line by "
                    "|H(f)|")
     locked = False
+    nrmse_test = False
 
     def bounds(self, ctx):
-        return {"mount_frequency": (2.0, 0.45 * ctx.fs), "mount_damping": (0.005, 0.5)}
+        # bolted metallic mounts and dynamometer tables: 1-20 % of critical damping
+        return {"mount_frequency": (2.0, 0.45 * ctx.fs), "mount_damping": (0.01, 0.2)}
 
     def propose(self, ctx, cur, residual):
         if ctx.value(self.role, "mount_frequency", cur.params) != 0.0:
@@ -81,6 +84,9 @@ class MountResonance(Effect):
 
         sol = optimize.least_squares(cresid, [best.x[0], best.x[1], 0.0], bounds=(
             [math.log(lo), math.log(0.005), -2e-3], [math.log(hi), math.log(0.5), 2e-3]))
+        # how well the resonance's phase curve explains the lines' phases (amplitude-weighted rms, rad)
+        wgt = np.abs(zr) / np.abs(zr).sum()
+        phase_rms = float(np.sqrt(np.sum(wgt * cresid(sol.x)[len(fr):] ** 2)))
         fn, zeta = math.exp(sol.x[0]), math.exp(sol.x[1])
         dof = max(2 * len(fr) - 3, 1)
         try:
@@ -97,7 +103,15 @@ class MountResonance(Effect):
         prop.signature = [fn]
         logs = {"mount_frequency": math.sqrt(max(cov[0, 0], 0)), "mount_damping": math.sqrt(max(cov[1, 1], 0))}
         return Fit({**cur.params, f"{unit}.mount_frequency": fn, f"{unit}.mount_damping": zeta}, values, 2, pred, std,
-                   dof, 0.0, {"log": logs})
+                   dof, 0.0, {"log": logs, "phase_rms": phase_rms})
+
+    def check(self, ctx, prop, fit, before, after):
+        """A resonance turns the phase of the lines it shapes (-90 deg at fn, -180 deg above): a record
+        whose lines grow without that phase is a model-form mismatch, not a mount."""
+        if fit.data["phase_rms"] > MOUNT_PHASE_RMS:
+            return (f"the lines' phases do not follow a resonance (rms phase residual {fit.data['phase_rms']:.2f} rad "
+                    f"> {MOUNT_PHASE_RMS}): their amplitudes differ for another reason")
+        return None
 
 
 class FloorCorrection(Effect):
@@ -107,6 +121,7 @@ class FloorCorrection(Effect):
     description = ("Harmonic Drive stiffness and structural damping within their datasheet spreads: the "
                    "output-body resonance and its damping shape the floor")
     locked = False
+    nrmse_test = False
 
     def _nominal(self, ctx) -> dict[str, float]:
         return {p: ctx.nominal(self.role, p) for p in LOG_STEPS}
@@ -168,7 +183,7 @@ class SlipRingNoise(Effect):
     name, role = "slip_ring_noise", "slip_ring"
     description = "band-limited brush friction noise: broadband floor elevation up to its bandwidth"
     locked = False
-    stochastic = True
+    nrmse_test = False
     after = ("floor_correction",)
 
     def bounds(self, ctx):

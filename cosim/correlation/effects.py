@@ -186,7 +186,11 @@ class Effect:
     role = ""
     description = ""
     locked = True          # its lines are phase-locked to the drive angle
-    stochastic = False     # a random process: no time-domain (NRMSE) test
+    # whole-record NRMSE may not get worse: asked of effects whose lines' phase is fitted (line effects);
+    # not of a random process (a noise realisation cannot match the record's) nor of an effect that
+    # shapes lines by amplitude (a mount moves the phase of the lines near its resonance, where a model's
+    # own phase error then grows the time-domain error even as the amplitudes come right)
+    nrmse_test = True
     after: tuple[str, ...] = ()  # labels of effects to try (accept or reject) before this one
 
     def label(self) -> str:

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
     from .loop import Correlator
     from .residual import Evaluation
 
+ON_BOUND = 0.005         # a value within this share of its range from a bound is on the bound
+MIN_EXPLAINED = 0.5      # share of its own residual (fit window) an effect must explain
 MIN_SEGMENT_S = 2.0     # s: shorter segments cannot separate the lines of a round
 LSD_TOLERANCE_DB = 0.25  # dB: whole-record log-spectral distance may not rise by more
 NRMSE_TOLERANCE = 0.02  # relative rise of the whole-record NRMSE allowed
@@ -36,10 +38,17 @@ BAND_MATERIAL = 0.01     # a band's error counts when its error power grows by 1
 
 
 def out_of_bounds(bounds: dict[str, tuple[float, float]], values: dict) -> str | None:
+    """Every value strictly inside its physical range; one on a bound (a bounded fit that hit it) is
+    not identified by the record.  An amplitude may be 0 (its lower bound): the criterion rejects it."""
     for name, (lo, hi) in bounds.items():
         v = values.get(name)
-        if v is not None and not lo <= v <= hi:
+        if v is None:
+            continue
+        if not lo <= v <= hi:
             return f"{name} = {v:.4g} is outside its physical range [{lo:.4g}, {hi:.4g}]"
+        edge = ON_BOUND * (hi - lo)
+        if (v - lo < edge and lo != 0.0) or hi - v < edge:
+            return f"{name} = {v:.4g} sits on a bound of its physical range [{lo:.4g}, {hi:.4g}]: not identified"
     return None
 
 
@@ -64,8 +73,9 @@ def held_out(ctx: Correlator, prop: Proposal, before: Evaluation, after: Evaluat
 
 
 def held_out_reason(fit_frac: float, held_frac: float, ratio: float) -> str | None:
-    if fit_frac <= 0:
-        return "it does not reduce the residual of the fit window"
+    if fit_frac < MIN_EXPLAINED:
+        return (f"it explains {100 * fit_frac:.0f} % of its own residual in the fit window (< "
+                f"{100 * MIN_EXPLAINED:.0f} %): not the explanation of those lines")
     if held_frac < ratio * fit_frac:
         return (f"it explains {100 * held_frac:.0f} % of its residual on the held-out part against "
                 f"{100 * fit_frac:.0f} % in the fit window: it does not carry")
@@ -94,10 +104,10 @@ def phase_lock_reason(ctx: Correlator, prop: Proposal, before: Evaluation, min_c
     return None
 
 
-def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, stochastic: bool = False
+def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, nrmse_test: bool = True
                         ) -> str | None:
-    """None if no whole-record error gets worse (NRMSE not asked of a stochastic effect: a noise
-    realisation cannot match the record's)."""
+    """None if no whole-record error gets worse (the NRMSE only where ``nrmse_test``:
+    :attr:`cosim.correlation.effects.Effect.nrmse_test`)."""
     from .report import errors
 
     eb = errors(ctx, before)[ctx.primary]
@@ -105,7 +115,7 @@ def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, 
     if ea["log_spectral_distance_db"] > eb["log_spectral_distance_db"] + LSD_TOLERANCE_DB:
         return (f"the whole-record log-spectral distance gets worse ({eb['log_spectral_distance_db']:.2f} -> "
                 f"{ea['log_spectral_distance_db']:.2f} dB)")
-    if not stochastic and ea["nrmse"] > eb["nrmse"] * (1 + NRMSE_TOLERANCE):
+    if nrmse_test and ea["nrmse"] > eb["nrmse"] * (1 + NRMSE_TOLERANCE):
         return f"the whole-record NRMSE gets worse ({eb['nrmse']:.3f} -> {ea['nrmse']:.3f})"
     total = sum(eb["band_record_power"])
     for (lo, hi), b, a, pd, pb, pa in zip(ea["bands_hz"], eb["band_rms_error_db"], ea["band_rms_error_db"],

@@ -21,6 +21,7 @@ the rest is held out; the errors before and after are measured on the whole reco
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -134,6 +135,8 @@ class Correlator:
         self.rejected: list[dict] = []
         self.notes: list[str] = []
         self.log: list[str] = []
+        self.echo = None  # callable(str): progress lines as the loop goes (the command line prints them)
+        self._t0 = time.perf_counter()
 
     # --- parameters -----------------------------------------------------------------------
     def nominal(self, role: str, name: str) -> float:
@@ -195,10 +198,16 @@ class Correlator:
         fp, pm = self.model_floor_psd(ev)
         return resonance_frequency(fp, pm, hi=min(200.0, self.f_hi))
 
+    def say(self, text: str) -> None:
+        """Log a step of the loop (report ``log``), and echo it with the elapsed time and run count."""
+        self.log.append(text)
+        if self.echo is not None:
+            self.echo(f"[{time.perf_counter() - self._t0:6.0f} s, {self.runner.runs:3d} runs] {text}")
+
     def note(self, text: str) -> None:
         if text not in self.notes:
             self.notes.append(text)
-            self.log.append(text)
+            self.say(text)
 
     # --- model runs -----------------------------------------------------------------------------
     def evaluate(self, params: dict, align: bool = False) -> Evaluation:
@@ -323,14 +332,14 @@ class Correlator:
         cur = self.evaluate({}, align=True)
         self.delay = cur.delay
         self.baseline = cur
-        self.log.append(f"baseline model aligned with delay {self.delay * 1e3:.3f} ms; fit window "
+        self.say(f"baseline model aligned with delay {self.delay * 1e3:.3f} ms; fit window "
                         f"{self.fit_n / self.fs:.2f} s, held out {(len(self.t_full) - self.fit_n) / self.fs:.2f} s")
         # the model's gain error on the strong lines it does predict (not the residual lines it misses)
         missing = [r["freq_hz"] for r in self.residual_lines(cur)]
         strong = [f for f in self.strong_lines(count=16) if all(abs(f - g) > self.tol_hz for g in missing)]
         self.transfer_eps = transfer_error(np.abs(self.record_lines(strong)), np.abs(self.model_lines(cur, strong)),
                                            self.line_floor(strong))
-        self.log.append(f"transfer-path error from the {len(strong)} strong lines the model predicts: "
+        self.say(f"transfer-path error from the {len(strong)} strong lines the model predicts: "
                         f"{100 * self.transfer_eps:.1f} %")
         k_total = 0
         self.initial_residual = None
@@ -342,7 +351,7 @@ class Correlator:
             r_cur = self.objective(cur, lines)
             options = self._options(cur, residual, lines, r_cur, k_total)
             for dbic, prop, _ in options:
-                self.log.append(f"round {rnd}: candidate {prop.effect.label()} predicted dBIC {dbic:+.1f}"
+                self.say(f"round {rnd}: candidate {prop.effect.label()} predicted dBIC {dbic:+.1f}"
                                 f"{f' (searched {prop.searched})' if prop.searched > 1 else ''}, signature "
                                 f"{[round(x, 3) for x in prop.signature]} Hz")
             accepted = None
@@ -354,10 +363,10 @@ class Correlator:
                     break
             if accepted is None:
                 if options and options[0][0] > -s.bic_threshold:
-                    self.log.append(f"round {rnd}: no candidate pays for its parameters (best predicted dBIC "
+                    self.say(f"round {rnd}: no candidate pays for its parameters (best predicted dBIC "
                                     f"{options[0][0]:+.1f} > -{s.bic_threshold})")
                 elif not options:
-                    self.log.append(f"round {rnd}: no candidate matches the residual")
+                    self.say(f"round {rnd}: no candidate matches the residual")
                 if not any(o[0] <= -s.bic_threshold for o in options):
                     break
                 continue
@@ -410,15 +419,15 @@ class Correlator:
         if reason is None and eff.locked:
             reason = falsify.phase_lock_reason(self, prop, cur, self.s.min_phase_coherence)
         if reason is None:
-            reason = falsify.whole_record_reason(self, cur, ev, eff.stochastic)
+            reason = falsify.whole_record_reason(self, cur, ev, eff.nrmse_test)
         if reason is None:
             reason = eff.check(self, prop, fit, cur, ev)
         if reason is not None:
             self.rejected.append({"label": eff.label(), "name": eff.name, "values": fit.values, "reason": reason,
                                   "signature_hz": [float(x) for x in prop.signature]})
-            self.log.append(f"round {rnd}: {eff.label()} {_short(fit.values)} rejected: {reason}")
+            self.say(f"round {rnd}: {eff.label()} {_short(fit.values)} rejected: {reason}")
             return None
-        self.log.append(f"round {rnd}: {'corrected' if prop.update else 'added'} {eff.label()} {_short(fit.values)} "
+        self.say(f"round {rnd}: {'corrected' if prop.update else 'added'} {eff.label()} {_short(fit.values)} "
                         f"(verified dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of its residual in the fit window, "
                         f"{100 * held:.0f} % held out)")
         return Accepted(prop, fit, dbic, frac, held), ev
