@@ -279,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", type=int, nargs="*", help="record indices to run")
     ap.add_argument("--out", help="folder for the records, reports and benchmark.json (default: a temp folder)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--update", help="an earlier benchmark.json: run only --only records again, keep the others' "
+                    "scores, print the whole table (the plan is deterministic)")
     args = ap.parse_args(argv)
     cases = plan()
     if args.quick:
@@ -293,6 +295,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="corr_bench_"))
     out.mkdir(parents=True, exist_ok=True)
     scores = []
+    if args.update:
+        keep = json.loads(Path(args.update).read_text())["scores"]
+        redo = {c["index"] for c in cases}
+        scores = [sc for sc in keep if sc["index"] not in redo]
+        cases_all = plan()
     t0 = time.perf_counter()
     for c in cases:
         r = run_case(c, out, args.workers)
@@ -303,7 +310,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{[e['label'] for e in r['report']['effects_added']]} updates={s['updates']} false={s['false']} "
               f"tones={[(round(t['freq_hz'], 2), t['unexplained'], t['fitted']) for t in s['tones']]} "
               f"({r['correlate_s']:.0f} s)", flush=True)
-        (out / "benchmark.json").write_text(json.dumps({"cases": cases, "scores": scores}, indent=1, default=float))
+        scores.sort(key=lambda sc: sc["index"])
+        (out / "benchmark.json").write_text(json.dumps({"cases": cases_all if args.update else cases,
+                                                        "scores": scores}, indent=1, default=float))
     print()
     print(table(scores))
     print(f"\n{len(scores)} records in {time.perf_counter() - t0:.0f} s; results in {out}/benchmark.json")

@@ -84,9 +84,11 @@ class MountResonance(Effect):
 
         sol = optimize.least_squares(cresid, [best.x[0], best.x[1], 0.0], bounds=(
             [math.log(lo), math.log(0.005), -2e-3], [math.log(hi), math.log(0.5), 2e-3]))
-        # how well the resonance's phase curve explains the lines' phases (amplitude-weighted rms, rad)
-        wgt = np.abs(zr) / np.abs(zr).sum()
+        # how well the resonance's phase curve explains the lines' phases: rms over the lines, weighted by
+        # the record's line amplitude (a weak line's phase is mostly noise and model error), rad
+        wgt = d[ok] / d[ok].sum()
         phase_rms = float(np.sqrt(np.sum(wgt * cresid(sol.x)[len(fr):] ** 2)))
+        ctx.say(f"mount fit: phase residual {phase_rms:.2f} rad rms over {len(fr)} lines")
         fn, zeta = math.exp(sol.x[0]), math.exp(sol.x[1])
         dof = max(2 * len(fr) - 3, 1)
         try:
