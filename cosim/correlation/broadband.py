@@ -197,13 +197,7 @@ class SlipRingNoise(Effect):
         band = ctx.floor_excess_band(cur)
         if band is None:
             return None
-        # the output-body resonance from the physics, f = sqrt(K / J_o) / 2 pi (flexspline stiffness on the
-        # output body and its load): a hump picked from a floor PSD can be a line's skirt
-        k, j = 0.0, 0.0
-        if "hd" in ctx.roles:
-            k = ctx.value("hd", "stiffness", cur.params)
-            j = ctx.value("hd", "output_inertia", cur.params) + ctx.value("hd", "load_inertia", cur.params)
-        f_res = math.sqrt(k / j) / (2 * math.pi) if k > 0 and j > 0 else ctx.model_resonance(cur)
+        f_res = ctx.output_body_resonance(cur)
         if f_res is not None and band[1] < 3 * f_res:
             ctx.note(f"floor excess {band[0]:.3g}-{band[1]:.3g} Hz stays within 3 x the output-body resonance "
                      f"({f_res:.3g} Hz): a model-form mismatch a brush noise cannot be told from; not fitted")

@@ -317,7 +317,7 @@ class LineEffect(Effect):
             if np.all(np.abs(lf.dtheta) <= 0.02 * np.maximum(np.abs(theta), 0.05 * np.asarray(steps))):
                 break
             theta = theta + lf.dtheta
-            values, _ = self._values_std(theta, fit.data.get("cov", np.zeros((len(theta), len(theta)))))
+            values, _ = self._values_std(theta, np.zeros((len(theta), len(theta))))  # values only
             fit = Fit({**fit.params, **self._params(ctx, theta, prop.fixed)}, {**fit.values, **values}, fit.k,
                       fit.predicted, fit.std, fit.dof, fit.rel_model, {"jac": jac, "theta": theta})
         return fit

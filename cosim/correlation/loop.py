@@ -204,6 +204,16 @@ class Correlator:
         if self.echo is not None:
             self.echo(f"[{time.perf_counter() - self._t0:6.0f} s, {self.runner.runs:3d} runs] {text}")
 
+    def output_body_resonance(self, ev: Evaluation) -> float | None:
+        """Hz: ``sqrt(K / J_o) / 2 pi`` from the Harmonic Drive's stiffness, output inertia and load (a hump
+        picked from a floor PSD can be a line's skirt); the model floor's hump when there is no such unit."""
+        if "hd" in self.roles:
+            k = self.value("hd", "stiffness", ev.params)
+            j = self.value("hd", "output_inertia", ev.params) + self.value("hd", "load_inertia", ev.params)
+            if k > 0 and j > 0:
+                return math.sqrt(k / j) / (2 * math.pi)
+        return self.model_resonance(ev)
+
     def note(self, text: str) -> None:
         if text not in self.notes:
             self.notes.append(text)
