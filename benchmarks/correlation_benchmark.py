@@ -169,7 +169,7 @@ def true_hardware(case: dict, parameter: str) -> float | None:
     return NOMINAL[key] * case["off_nominal"].get(key, 1.0)
 
 
-def run_case(case: dict, folder: Path, workers: int) -> dict:
+def run_case(case: dict, folder: Path, workers: int, fmu_dir: Path | None = None) -> dict:
     from cosim.correlation import Settings, correlate
     from cosim.testbench import Facility, TestPoint
     from cosim.testbench.emulator import ModellingChoices, emulate_record
@@ -186,7 +186,7 @@ def run_case(case: dict, folder: Path, workers: int) -> dict:
                          seed=case["seed"])
     t1 = time.perf_counter()
     rep = correlate(rec, folder / f"rec{case['index']:02d}_out", settings=Settings(fit_window=0.0, workers=workers),
-                    figures=False)
+                    fmu_dir=fmu_dir, figures=False)
     return {"report": rep, "emulate_s": t1 - t0, "correlate_s": time.perf_counter() - t1}
 
 

@@ -27,9 +27,9 @@ def _pick(kind: str, mode: str = "microstep") -> dict:
 
 @pytest.mark.parametrize("kind,mode", [("clean", "fullstep_current"), ("tone_near_order", "microstep"),
                                        ("phase_current_offset", "fullstep_current")])
-def test_benchmark_record(tmp_path, kind, mode):
+def test_benchmark_record(tmp_path, all_fmus, kind, mode):
     case = _pick(kind, mode)
-    rep = bench.run_case(case, tmp_path, workers=2)["report"]
+    rep = bench.run_case(case, tmp_path, workers=2, fmu_dir=all_fmus)["report"]
     s = bench.score(case, rep)
     assert not s["false"], (s, "\n".join(rep["log"]))
     for t in s["tones"]:

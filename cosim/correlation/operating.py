@@ -86,6 +86,9 @@ def unit_roles(sc: Scenario) -> dict[str, str]:
     by_model = {v: k for k, v in ROLE_MODELS.items()}
     roles: dict[str, str] = {}
     for name, spec in sc.units.items():
+        if not Path(spec.fmu).is_file():
+            raise InputError(f"unit {name!r}: FMU file {spec.fmu} does not exist (build the FMUs with "
+                             f"`python3 build_fmus.py`, or pass the folder that holds them)")
         try:
             model = read_model_description(str(spec.fmu), validate=False).modelName
         except Exception:  # noqa: BLE001 - a foreign or unreadable FMU simply has no role

@@ -1,0 +1,99 @@
+#!/usr/bin/env python3
+"""Before/after check that a refactor keeps every result bit-identical (run on demand).
+
+    python benchmarks/bit_identity.py --before REV [--stop 0.5]
+
+Checks out ``REV`` (a commit, default ``HEAD~1``) into a temporary git worktree and, in the same run,
+runs each scenario below under every algorithm with the CLI of both trees (``cosim run S --algorithm
+A --stop T --no-figures``), from the same built FMUs (``build/fmus`` of this checkout). Every number
+of ``results.csv`` and of ``report.json`` (bands, lines, verdicts) must be identical: the script
+compares the SHA-256 of ``results.csv`` and the canonical JSON of the report with the run's wall
+times and paths removed. Exit status 1 if anything differs.
+
+Only the CLI is used, so the check holds across a change of the package layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ("scenarios/septa24_flight_microstep.toml", "scenarios/septa24_flight_fullstep_current.toml",
+             "scenarios/septa24_flight_fullstep_voltage.toml", "scenarios/breadboard.toml",
+             "scenarios/motor_fixed_load_microstep.toml", "third_party/scenarios/breadboard_c_slip_ring.toml")
+ALGORITHMS = ("jacobi", "gauss-seidel", "iterative", "ecco")
+VOLATILE = {"wall_time_s", "elapsed_s", "real_time_factor", "created", "path", "scenario_path", "out_dir",
+            "written", "host", "python", "platform", "versions"}
+
+
+def _strip(obj):
+    """The report without what legitimately differs between two runs (times, paths, versions)."""
+    if isinstance(obj, dict):
+        return {k: _strip(v) for k, v in obj.items() if k not in VOLATILE}
+    if isinstance(obj, list):
+        return [_strip(v) for v in obj]
+    return obj
+
+
+def collect(tree: Path, stop: float, out: Path) -> dict[str, dict[str, str]]:
+    """Run every scenario x algorithm with the CLI of ``tree``; digest of each run's outputs."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    digests: dict[str, dict[str, str]] = {}
+    for sc in SCENARIOS:
+        for alg in ALGORITHMS:
+            key = f"{sc} [{alg}]"
+            d = out / f"{Path(sc).stem}_{alg}"
+            cmd = [sys.executable, "-c", "import sys; from cosim.cli import main; sys.exit(main(sys.argv[1:]))",
+                   "run", str(tree / sc), "-o", str(d), "--algorithm", alg, "--stop", str(stop), "--no-figures",
+                   "--no-progress"]
+            p = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
+            if p.returncode != 0:
+                digests[key] = {"error": (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]}
+                continue
+            rep = json.loads((d / "report.json").read_text())
+            digests[key] = {
+                "results.csv": hashlib.sha256((d / "results.csv").read_bytes()).hexdigest(),
+                "report.json": hashlib.sha256(json.dumps(_strip(rep), sort_keys=True).encode()).hexdigest(),
+            }
+            print(f"  {tree.name}: {key}", flush=True)
+    return digests
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--before", default="HEAD~1", help="commit to compare with (default HEAD~1)")
+    ap.add_argument("--stop", type=float, default=0.5, help="simulated seconds of each run (default 0.5)")
+    args = ap.parse_args(argv)
+    if not (ROOT / "build" / "fmus").is_dir() or not (ROOT / "build" / "third_party").is_dir():
+        sys.exit("build the FMUs first: python3 build_fmus.py && python3 third_party/build_third_party.py")
+    tmp = Path(tempfile.mkdtemp(prefix="bit_identity_"))
+    old = tmp / "before"
+    try:
+        subprocess.run(["git", "worktree", "add", "--detach", str(old), args.before], cwd=ROOT, check=True,
+                       capture_output=True)
+        (old / "build").symlink_to(ROOT / "build")  # the same FMUs (ours and the third-party ones)
+        before = collect(old, args.stop, tmp / "out_before")
+        after = collect(ROOT, args.stop, tmp / "out_after")
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=ROOT, capture_output=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+    bad = 0
+    for key in before:
+        same = before[key] == after.get(key)
+        bad += not same
+        change = "" if same else f"  {before[key]} -> {after.get(key)}"
+        print(f"{'identical' if same else 'DIFFERENT'}  {key}{change}")
+    print(f"{len(before) - bad}/{len(before)} runs identical to {args.before}")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
