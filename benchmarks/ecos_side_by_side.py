@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _ours(ssp: Path, stop: float) -> float:
     from timing import timed_master_run
 
-    from cosim.ssp import load_ssp
+    from cosim.interop.ssp import load_ssp
 
     return timed_master_run(load_ssp(ssp, {"experiment.stop": stop, "experiment.algorithm": "jacobi"}),
                             record=["loads.Tz"])
@@ -27,7 +27,7 @@ def _ours(ssp: Path, stop: float) -> float:
 def _ecos(ssp: Path, stop: float, h: float) -> float:
     from ecospy import EcosSimulation
 
-    from cosim.ssp import PARAMETER_SET
+    from cosim.interop.ssp import PARAMETER_SET
 
     sim = EcosSimulation(ssp_path=str(ssp), step_size=h)
     try:
@@ -44,8 +44,8 @@ def _ecos(ssp: Path, stop: float, h: float) -> float:
 
 
 def compare(stop: float, reps: int, scenarios=("breadboard.toml", "septa24_flight_microstep.toml")) -> dict:
-    from cosim.scenario import load_scenario
-    from cosim.ssp import export_ssp
+    from cosim.interop.ssp import export_ssp
+    from cosim.model.scenario import load_scenario
 
     out: dict = {"available": True, "step_s": 1e-4, "simulated_s": stop}
     with tempfile.TemporaryDirectory() as tmp:

@@ -12,7 +12,7 @@ Prints a table and writes benchmarks/results.json:
   floor of the Python loop); master overhead = (step - floor) / step;
 - the per-call cost of each unit's set / doStep / get in the replay (which unit dominates);
 - real-time factor of the SEPTA24 64-microstep flight scenario at a 1e-4 s macro step;
-- our master against the Ecos engine on the same SSP (when ecospy and cosim.ssp are available);
+- our master against the Ecos engine on the same SSP (when ecospy and cosim.interop.ssp are available);
 - DoE throughput on 1 and 2 worker processes (benchmarks/doe_throughput.py), for runs of
   seconds and for short runs.
 
@@ -37,9 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from cosim.master import Master  # noqa: E402
-from cosim.scenario import load_scenario  # noqa: E402
-from cosim.system import System  # noqa: E402
+from cosim.engine.master import Master  # noqa: E402
+from cosim.model.scenario import load_scenario  # noqa: E402
+from cosim.model.system import System  # noqa: E402
 
 SCENARIOS = {"flight": ROOT / "scenarios" / "septa24_flight_microstep.toml",
              "breadboard": ROOT / "scenarios" / "breadboard.toml"}
@@ -69,7 +69,7 @@ class _Replay:
     """
 
     def __init__(self, path: Path, stop: float):
-        from cosim.units import _raw
+        from cosim.fmi.unit import _raw
 
         sc = load_scenario(path, {"experiment.stop": stop})
         self.master = m = Master(System(sc), progress=False)
@@ -142,7 +142,7 @@ class _Replay:
                                                          vp(u.out_vals.ctypes.data))))
 
         # the same calls as C structures, for the C replay (no ctypes call per FMI call)
-        from cosim import steploop
+        from cosim.engine import steploop
 
         self.c_replay = steploop.replay_function()
         self.c_calls = (steploop.CallT * len(log))()
@@ -210,7 +210,7 @@ def ecos_ratio(stop: float, reps: int) -> dict | None:
     try:
         import ecospy  # noqa: F401
 
-        from cosim import ssp  # noqa: F401
+        from cosim.interop import ssp  # noqa: F401
     except Exception as exc:  # optional: the interoperability layer provides both
         return {"available": False, "reason": f"{type(exc).__name__}: {exc}"}
     from ecos_side_by_side import compare

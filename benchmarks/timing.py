@@ -8,8 +8,8 @@ import time
 def timed_master_run(sc, record: list[str] | None = None, info: dict | None = None) -> float:
     """Seconds spent in ``Master.run`` for scenario ``sc`` (instantiation excluded); ``info``
     receives which step loop ran ("native" or "python")."""
-    from cosim.master import Master
-    from cosim.system import System
+    from cosim.engine.master import Master
+    from cosim.model.system import System
 
     m = Master(System(sc), record=record, progress=False)
     m.start()

@@ -1,5 +1,5 @@
 """``python -m cosim`` is the ``cosim`` command."""
 
-from .cli import entry
+from cosim.cli import entry
 
 entry()

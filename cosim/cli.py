@@ -14,8 +14,8 @@ import math
 import sys
 from pathlib import Path
 
-from .errors import CosimError, InputError, UnitFailure
-from .scenario import use_fmu_dir
+from cosim.errors import CosimError, InputError, UnitFailure
+from cosim.model.scenario import use_fmu_dir
 
 
 def _parse_set(items: list[str]) -> dict[str, object]:
@@ -39,10 +39,10 @@ def _parse_set(items: list[str]) -> dict[str, object]:
 
 
 def cmd_run(args) -> int:
-    from .master import run_scenario
-    from .report import analysis_settings, load_channels_of, write_analysis
-    from .results import write_results
-    from .scenario import load_scenario
+    from cosim.analysis.report import analysis_settings, load_channels_of, write_analysis
+    from cosim.analysis.results import write_results
+    from cosim.engine.master import run_scenario
+    from cosim.model.scenario import load_scenario
 
     overrides = _parse_set(args.set)
     if args.stop is not None:
@@ -53,7 +53,7 @@ def cmd_run(args) -> int:
         overrides["experiment.step"] = args.step
     path = Path(args.scenario)
     if path.suffix.lower() == ".ssp":
-        from .ssp import load_ssp
+        from cosim.interop.ssp import load_ssp
 
         sc = load_ssp(path, overrides)
     else:
@@ -93,8 +93,8 @@ def cmd_run(args) -> int:
 
 
 def cmd_analyze(args) -> int:
-    from .records import read_record
-    from .report import analysis_settings, write_analysis
+    from cosim.analysis.records import read_record
+    from cosim.analysis.report import analysis_settings, write_analysis
 
     rec = read_record(args.record)
     settings = {}
@@ -120,7 +120,7 @@ def cmd_analyze(args) -> int:
 def cmd_correlate(args) -> int:
     import time
 
-    from .correlation import BearingGeometry, Settings, correlate
+    from cosim.correlation import BearingGeometry, Settings, correlate
 
     geometry = BearingGeometry()
     if args.bearing:
@@ -155,7 +155,7 @@ def cmd_correlate(args) -> int:
 
 
 def cmd_doe(args) -> int:
-    from .doe import run_doe
+    from cosim.doe.core import run_doe
 
     overrides = _parse_set(args.set)
     if args.stop is not None:
@@ -179,7 +179,7 @@ def cmd_doe(args) -> int:
 
 def _export_scenario(args):
     """The scenario (TOML or SSP) of an export command, with its overrides and --fmu-dir."""
-    from .ssp import load_any
+    from cosim.interop.ssp import load_any
 
     overrides = _parse_set(args.set)
     for key, value in (("stop", args.stop), ("step", args.step), ("algorithm", args.algorithm)):
@@ -192,7 +192,7 @@ def _export_scenario(args):
 
 
 def cmd_export_ssp(args) -> int:
-    from .ssp import export_ssp
+    from cosim.interop.ssp import export_ssp
 
     sc = _export_scenario(args)
     out = export_ssp(sc, args.output, shim=not args.no_shim)
@@ -201,7 +201,7 @@ def cmd_export_ssp(args) -> int:
 
 
 def cmd_export_fmu(args) -> int:
-    from .composite import export_fmu
+    from cosim.interop.composite import export_fmu
 
     sc = _export_scenario(args)
     out = export_fmu(sc, args.output, shim=not args.no_shim)

@@ -138,7 +138,7 @@ class Sade(SadaSlave):
 
         self._rate = float(self.controller_rate)
         # Full-step position s(t) = _s0 + _srd t and the direction flag: attributes of their own,
-        # the composite SADA FMU (cosim/composite.py) changes them at run time.
+        # the composite SADA FMU (cosim/interop/composite.py) changes them at run time.
         self._s0 = self.initial_electrical_angle / HALF_PI  # full steps
         self._srd = self.step_rate * self.direction  # full steps per second, signed
         self._fwd = self.direction > 0

@@ -51,7 +51,7 @@ def all_fmus(build_fmu, fmu_dir) -> Path:
 
 def load_with_fmus(scenario: str | Path, fmu_dir: Path, overrides: dict | None = None):
     """Load a scenario of ``scenarios/`` with its FMUs taken from ``fmu_dir``."""
-    from cosim.scenario import load_scenario, use_fmu_dir
+    from cosim.model.scenario import load_scenario, use_fmu_dir
 
     path = Path(scenario)
     if not path.is_absolute():

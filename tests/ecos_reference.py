@@ -1,11 +1,11 @@
-"""The Ecos engine's fixed-step (Jacobi) sequence, re-enacted with cosim.units (test helper).
+"""The Ecos engine's fixed-step (Jacobi) sequence, re-enacted with cosim.fmi.unit (test helper).
 
 Ecos 0.7 (ecos/simulation.cpp, algorithm/fixed_step_algorithm.cpp) initialises with N passes of
 "set inputs, get outputs, transfer all connections" in initialisation mode, then per step:
 every instance sets its inputs, steps and gets its outputs (in parallel); then all connections
 transfer once from those outputs; then every instance sets the new inputs and gets its outputs
 again.  A feed-through unit's refreshed output therefore reaches its consumers one macro step
-later, whereas cosim.master propagates feed-through in topological order at the same point.
+later, whereas cosim.engine.master propagates feed-through in topological order at the same point.
 docs/interoperability.md explains and bounds the difference; this helper proves the explanation
 by reproducing Ecos' numbers exactly.
 """
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cosim.system import System
+from cosim.model.system import System
 
 
 def ecos_jacobi(sc, n_steps: int, record: list[str]) -> np.ndarray:

@@ -31,7 +31,7 @@ def build_dynamometer_load(out: Path) -> Path:
 
 def third_party_scenario(name: str, fmu_dir: Path, tp_dir: Path, overrides: dict | None = None):
     """A scenario of third_party/scenarios/ with our FMUs from ``fmu_dir``, theirs from ``tp_dir``."""
-    from cosim.scenario import load_scenario, use_fmu_dir
+    from cosim.model.scenario import load_scenario, use_fmu_dir
 
     sc = load_scenario(THIRD_PARTY / "scenarios" / name, overrides)
     use_fmu_dir(sc, fmu_dir)
@@ -43,7 +43,7 @@ def ecos_unavailable() -> str | None:
     """Why the Ecos tests cannot run here (None: they can)."""
     if importlib.util.find_spec("ecospy") is None:
         return "ecospy is not installed (pip install ecospy; it is a test dependency)"
-    from cosim.ecos_launcher import EcosError, check_runs, ecos_binary
+    from cosim.interop.ecos_launcher import EcosError, check_runs, ecos_binary
 
     try:
         check_runs(ecos_binary(), {})
@@ -57,11 +57,11 @@ def run_ecos_cli(args: list[str], cwd: Path, preload: bool = False, timeout: flo
     """Run the bare ecos binary (no LD_PRELOAD, clean environment) or through the launcher."""
     import os
 
-    from cosim.ecos_launcher import ecos_binary
+    from cosim.interop.ecos_launcher import ecos_binary
 
     if preload:
-        return subprocess.run([sys.executable, "-m", "cosim.ecos_launcher", *args], cwd=cwd, capture_output=True,
-                              text=True, timeout=timeout)
+        return subprocess.run([sys.executable, "-m", "cosim.interop.ecos_launcher", *args], cwd=cwd,
+                              capture_output=True, text=True, timeout=timeout)
     env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "PYTHONHOME", "PYTHONPATH")}
     env.update(extra_env or {})
     return subprocess.run([str(ecos_binary()), *args], cwd=cwd, capture_output=True, text=True, env=env,

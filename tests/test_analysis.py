@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from cosim.analysis import (
+from cosim.analysis.spectra import (
     amplitude_spectrum,
     analyze,
     band_rms,

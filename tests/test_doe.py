@@ -1,4 +1,4 @@
-"""Designs of experiments (cosim.doe): designs, the paper's findings on short runs, resume, crashes,
+"""Designs of experiments (cosim.doe.core): designs, the paper's findings on short runs, resume, crashes,
 dask vs process pool, the ``cosim doe`` command."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from cosim.doe import (
+from cosim.doe.core import (
     _rank,
     build_design,
     datasheet_spreads,
@@ -390,8 +390,8 @@ def test_timed_out_and_crashed_runs_leave_nothing_behind(tmp_path, all_fmus, mon
 
 
 def test_worker_extraction_cache_gives_every_run_a_fresh_copy(tmp_path, build_fmu):
-    from cosim import fmu_archive
-    from cosim.doe import _ExtractionCache
+    from cosim.doe.core import _ExtractionCache
+    from cosim.fmi import archive as fmu_archive
 
     calls = []
 

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from cosim.analysis import amplitude_spectrum, band_rms, noise_floor, power_spectral_density
-from cosim.records import read_record
+from cosim.analysis.records import read_record
+from cosim.analysis.spectra import amplitude_spectrum, band_rms, noise_floor, power_spectral_density
 from cosim.testbench import (
     EmulatedFacility,
     Facility,
@@ -264,7 +264,7 @@ def test_parameters_from_the_toml_and_key_errors():
 
 def test_emulator_does_not_import_the_fmu_stack():
     """The emulator's own modules, and the record format they write through, import none of fmus_src,
-    pythonfmu, fmpy, cosim.master (nor the FMU-based generator)."""
+    pythonfmu, fmpy, cosim.engine.master (nor the FMU-based generator)."""
     here = Path(emu.__file__).parent
     for name in ("emulator.py", "emulator_core.py", "record_io.py"):
         tree = ast.parse((here / name).read_text())

@@ -15,9 +15,9 @@ import pytest
 from conftest import ROOT, load_with_fmus
 
 from cosim.cli import main
-from cosim.composite import LOAD_OUTPUTS, export_fmu
+from cosim.engine.master import run_scenario
 from cosim.errors import InputError
-from cosim.master import run_scenario
+from cosim.interop.composite import LOAD_OUTPUTS, export_fmu
 
 LOADS = [f"loads.{c}" for c in LOAD_OUTPUTS]
 STOP = 0.05

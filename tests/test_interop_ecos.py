@@ -1,8 +1,8 @@
 """Our FMUs in a host that is not a Python program: the Ecos engine (issue #6).
 
 - The Ecos CLI (C++) runs our exported SSP with no environment set up: the libpython shim of
-  cosim.pyshim makes the pythonfmu binaries load CPython themselves.  Without the shim the CLI
-  crashes; the launcher (python -m cosim.ecos_launcher) then runs it with LD_PRELOAD.
+  cosim.interop.pyshim makes the pythonfmu binaries load CPython themselves.  Without the shim the CLI
+  crashes; the launcher (python -m cosim.interop.ecos_launcher) then runs it with LD_PRELOAD.
 - ecospy (Ecos in-process) gives the same interface torque as our master with the Jacobi algorithm
   to the last bit where no feed-through unit sits inside a chain (motor, breadboard); on the flight
   chain (slip ring between Harmonic Drive and array) Ecos delays a feed-through output by one step:
@@ -26,8 +26,8 @@ from interop_support import (
     third_party_scenario,
 )
 
-from cosim.master import run_scenario
-from cosim.ssp import PARAMETER_SET, export_ssp
+from cosim.engine.master import run_scenario
+from cosim.interop.ssp import PARAMETER_SET, export_ssp
 
 _why = ecos_unavailable()
 pytestmark = pytest.mark.skipif(_why is not None, reason=f"Ecos cannot run here: {_why}")
@@ -105,7 +105,7 @@ def test_without_the_shim_the_cli_crashes_and_the_launcher_runs_it(all_fmus, tmp
 
 def test_shim_without_libpython_says_what_is_missing(all_fmus, tmp_path, monkeypatch):
     """A host without the build machine's libpython gets one clear line; SADA_LIBPYTHON points to one."""
-    import cosim.pyshim as pyshim
+    import cosim.interop.pyshim as pyshim
 
     real, _ = pyshim.libpython()
     monkeypatch.setattr(pyshim, "libpython", lambda: (tmp_path / "nowhere" / "libpython3.11.so.1.0",
@@ -159,7 +159,7 @@ def test_ecos_applies_the_ssp_linear_transformations(all_fmus, tmp_path):
 
 
 def test_composite_fmu_runs_in_ecos(all_fmus, tmp_path):
-    from cosim.composite import export_fmu
+    from cosim.interop.composite import export_fmu
 
     stop = 0.05
     sc = load_with_fmus("breadboard.toml", all_fmus, {"experiment.stop": stop})

@@ -14,9 +14,9 @@ from interop_support import build_brush_slip_ring, needs_gcc, third_party_scenar
 from lxml import etree
 
 from cosim.cli import main
+from cosim.engine.master import run_scenario
 from cosim.errors import InputError
-from cosim.master import run_scenario
-from cosim.ssp import ANNOTATION_TYPE, NS, PARAMETER_SET, export_ssp, load_ssp
+from cosim.interop.ssp import ANNOTATION_TYPE, NS, PARAMETER_SET, export_ssp, load_ssp
 
 STOP = 0.05
 
@@ -129,7 +129,7 @@ def test_cli_export_and_run_ssp(all_fmus, tmp_path):
 
 
 def test_pythonfmu_units_in_the_ssp_carry_the_libpython_shim(breadboard_ssp):
-    from cosim.pyshim import is_shimmed
+    from cosim.interop.pyshim import is_shimmed
 
     _, path = breadboard_ssp
     with zipfile.ZipFile(path) as zf:

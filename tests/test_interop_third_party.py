@@ -4,7 +4,7 @@
   with gcc into a real FMU with its own modelDescription; other variable names and angles in degrees,
   swapped in for our SlipRing through the scenario's connections and linear transformations. Same
   equations, same step: it reproduces the Python unit within 1e-9 relative.
-- DynamometerLoad: an FMI 3.0 co-simulation FMU (pythonfmu3) run through cosim.units' FMI 3 path.
+- DynamometerLoad: an FMI 3.0 co-simulation FMU (pythonfmu3) run through cosim.fmi.unit' FMI 3 path.
 """
 
 from __future__ import annotations
@@ -20,9 +20,9 @@ from interop_support import (
     third_party_scenario,
 )
 
-from cosim.master import run_scenario
-from cosim.system import System
-from cosim.units import Unit
+from cosim.engine.master import run_scenario
+from cosim.fmi.unit import Unit
+from cosim.model.system import System
 
 STOP = 0.2
 

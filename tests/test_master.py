@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from conftest import ROOT, load_with_fmus
 
-from cosim.master import run_scenario
-from cosim.scenario import load_scenario
+from cosim.engine.master import run_scenario
+from cosim.model.scenario import load_scenario
 
 STIFF = """
 [experiment]
@@ -71,8 +71,8 @@ def test_unit_failure_keeps_records_and_names_unit_variable_time(tmp_path, all_f
 
 def test_iterative_needs_rollback_support(tmp_path, all_fmus):
     sc = stiff(tmp_path, all_fmus, "iterative", stop=0.01)
-    from cosim.master import Master
-    from cosim.system import System
+    from cosim.engine.master import Master
+    from cosim.model.system import System
 
     system = System(sc)
     system.units["hd"].can_get_set_state = False  # as a unit without canGetAndSetFMUstate

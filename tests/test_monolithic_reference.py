@@ -1,4 +1,4 @@
-"""Co-simulation master against the monolithic reference model (cosim/reference.py).
+"""Co-simulation master against the monolithic reference model (cosim/verification/monolithic.py).
 
 Method and numbers: docs/verification.md.  Breadboard chain (SADE microstep 16, 0.4 A,
 50 full steps/s -> motor -> Harmonic Drive + 0.5 kg m^2 dummy -> slip ring), smooth friction
@@ -24,14 +24,14 @@ import numpy as np
 import pytest
 from unit_driver import UnitDriver
 
-from cosim.master import run_scenario
-from cosim.reference import (
+from cosim.engine.master import run_scenario
+from cosim.model.scenario import load_scenario
+from cosim.verification.monolithic import (
     SadeController,
     nrmse,
     params_from_scenario,
     simulate_breadboard_reference,
 )
-from cosim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 BREADBOARD = ROOT / "scenarios" / "breadboard.toml"

@@ -1,4 +1,4 @@
-"""Motorization analysis per ECSS-E-ST-33-01C (cosim.motorization) against hand calculations."""
+"""Motorization analysis per ECSS-E-ST-33-01C (cosim.analysis.motorization) against hand calculations."""
 
 from __future__ import annotations
 
@@ -7,9 +7,7 @@ import math
 import pytest
 from conftest import load_with_fmus
 
-from cosim.doe import datasheet_spreads
-from cosim.errors import InputError
-from cosim.motorization import (
+from cosim.analysis.motorization import (
     FACTORS,
     Component,
     MotorizationSettings,
@@ -17,6 +15,8 @@ from cosim.motorization import (
     evaluate,
     required_torque,
 )
+from cosim.doe.core import datasheet_spreads
+from cosim.errors import InputError
 
 
 def test_ecss_table_4_2_factors():

@@ -16,10 +16,10 @@ import pytest
 from conftest import ROOT
 from fixtures_hostile import model_description, rewrite_fmu
 
+from cosim.analysis.records import read_record
 from cosim.errors import InputError
-from cosim.records import read_record
-from cosim.scenario import load_scenario
-from cosim.system import System
+from cosim.model.scenario import load_scenario
+from cosim.model.system import System
 
 BASE = """\
 [experiment]
@@ -45,8 +45,8 @@ def no_instantiation(monkeypatch):
     def trap(*a, **k):
         raise AssertionError("an FMU was instantiated/extracted while checking bad input")
 
-    monkeypatch.setattr("cosim.units.Unit.instantiate", trap)
-    monkeypatch.setattr("cosim.units.safe_extract", trap)
+    monkeypatch.setattr("cosim.fmi.unit.Unit.instantiate", trap)
+    monkeypatch.setattr("cosim.fmi.unit.safe_extract", trap)
 
 
 def check(path: Path) -> InputError:
@@ -227,7 +227,7 @@ def test_unconnected_input_without_a_value(tmp_path, all_fmus, monkeypatch):
     # ... and an FMU read without that check meets the system check: connect it or give it a value
     import fmpy
 
-    monkeypatch.setattr("cosim.units.read_model_description",
+    monkeypatch.setattr("cosim.fmi.unit.read_model_description",
                         lambda f, validate=True: fmpy.read_model_description(f, validate=False))
     err = check(write(tmp_path, text))
     assert "input hd.shaft_out_tau is not connected and has no start value" in str(err)

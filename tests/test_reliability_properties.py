@@ -21,10 +21,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from cosim.analysis.records import read_record
 from cosim.errors import InputError
-from cosim.records import read_record
-from cosim.scenario import ALGORITHMS, EXPERIMENT_KEYS, load_scenario
-from cosim.system import System
+from cosim.model.scenario import ALGORITHMS, EXPERIMENT_KEYS, load_scenario
+from cosim.model.system import System
 
 EXAMPLES = 150
 SETTINGS = settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
@@ -184,8 +184,8 @@ def trap(monkeypatch):
     def no(*a, **k):
         raise AssertionError("instantiated/extracted an FMU while loading a scenario")
 
-    monkeypatch.setattr("cosim.units.Unit.instantiate", no)
-    monkeypatch.setattr("cosim.units.safe_extract", no)
+    monkeypatch.setattr("cosim.fmi.unit.Unit.instantiate", no)
+    monkeypatch.setattr("cosim.fmi.unit.safe_extract", no)
 
 
 def _load(text: str | bytes) -> str:

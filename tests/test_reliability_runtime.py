@@ -22,10 +22,10 @@ import pytest
 from conftest import ROOT
 from fixtures_hostile import build_c_fmu, build_failing_fmu
 
+from cosim.engine.master import Master, run_scenario
 from cosim.errors import UnitFailure
-from cosim.master import Master, run_scenario
-from cosim.scenario import load_scenario
-from cosim.system import System
+from cosim.model.scenario import load_scenario
+from cosim.model.system import System
 
 SCENARIO = """\
 [experiment]
@@ -132,7 +132,7 @@ def test_exception_in_exit_initialisation_is_named_and_does_not_crash(tmp_path, 
 
 CRASH_AT_EXIT = """
 import sys
-from cosim.units import Unit
+from cosim.fmi.unit import Unit
 u = Unit("bad", sys.argv[1])
 u.instantiate()
 u.enter_initialization(0.0, 1.0)

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cosim.errors import InputError
-from cosim.scenario import find_line, load_scenario
+from cosim.model.scenario import find_line, load_scenario
 
 BASE = """
 [experiment]
@@ -38,7 +38,7 @@ def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
 def error_of(path: Path) -> InputError:
     with pytest.raises(InputError) as info:
         sc = load_scenario(path)
-        from cosim.system import System
+        from cosim.model.system import System
 
         System(sc)
     return info.value
@@ -98,7 +98,7 @@ def test_unit_mismatch_needs_a_transformation(tmp_path, all_fmus):
     err = error_of(write(tmp_path, text))
     assert "unit mismatch 'A' -> 'N.m'" in str(err)
     ok = text.replace('to = "hd.shaft_out_tau"\n', 'to = "hd.shaft_out_tau"\nfactor = 0.5\n')
-    from cosim.system import System
+    from cosim.model.system import System
 
     System(load_scenario(write(tmp_path, ok, "ok.toml")))  # a declared transformation converts
 

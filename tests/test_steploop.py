@@ -1,4 +1,4 @@
-"""The native step loop (cosim.steploop) against the master's Python loops.
+"""The native step loop (cosim.engine.steploop) against the master's Python loops.
 
 The C block loop must make the same FMI calls with the same values as the Python single-rate
 loops: every recorded value, every bond residual and every error message must be identical
@@ -14,10 +14,10 @@ from conftest import load_with_fmus
 from fixtures_hostile import build_failing_fmu
 from test_reliability_runtime import scenario
 
-from cosim import steploop
-from cosim.master import Master
-from cosim.scenario import load_scenario
-from cosim.system import System
+from cosim.engine import steploop
+from cosim.engine.master import Master
+from cosim.model.scenario import load_scenario
+from cosim.model.system import System
 
 
 def _run(sc, loop: str, monkeypatch, decimation=None):

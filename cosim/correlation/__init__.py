@@ -18,13 +18,13 @@ import copy
 import json
 from pathlib import Path
 
-from ..records import read_record
-from .effects import BearingGeometry, DriveFrequencies
-from .loop import Correlator, Settings
-from .operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
-from .outputs import plot_correlation, write_markdown, write_scenario
-from .report import build, errors
-from .spectral import complex_lines, detection_threshold
+from cosim.analysis.records import read_record
+from cosim.correlation.effects import BearingGeometry, DriveFrequencies
+from cosim.correlation.loop import Correlator, Settings
+from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
+from cosim.correlation.outputs import plot_correlation, write_markdown, write_scenario
+from cosim.correlation.report import build, errors
+from cosim.correlation.spectral import complex_lines, detection_threshold
 
 
 def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path | None = None,

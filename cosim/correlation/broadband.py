@@ -17,7 +17,7 @@ import math
 import numpy as np
 from scipy import optimize
 
-from .effects import Effect, Fit, Proposal
+from cosim.correlation.effects import Effect, Fit, Proposal
 
 # relative finite-difference steps (log scale) of the floor-correction sensitivity runs
 LOG_STEPS = {"stiffness": math.log(1.05), "structural_damping": math.log(1.25)}

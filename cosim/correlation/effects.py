@@ -28,10 +28,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .fit import complex_lstsq, interval, polar_std
+from cosim.correlation.fit import complex_lstsq, interval, polar_std
 
 if TYPE_CHECKING:  # the loop is the context every effect is given
-    from .loop import Correlator, Evaluation
+    from cosim.correlation.loop import Correlator, Evaluation
 
 
 @dataclass(frozen=True)
@@ -491,7 +491,7 @@ class BearingRipple(LineEffect):
 
 def catalogue(geometry: BearingGeometry | None = None) -> list[Effect]:
     """Every candidate effect (line effects here, floor effects in :mod:`cosim.correlation.broadband`)."""
-    from .broadband import FloorCorrection, MountResonance, SlipRingNoise
+    from cosim.correlation.broadband import FloorCorrection, MountResonance, SlipRingNoise
 
     return [PhaseCurrentOffset(), PhaseGainImbalance(), DetentTorque(), *(TorqueHarmonic(k) for k in (2, 3, 4)),
             *(KinematicError(n) for n in (1, 2)), BearingRipple(geometry), MountResonance(), FloorCorrection(),

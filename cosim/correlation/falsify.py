@@ -20,12 +20,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .spectral import complex_lines, phase_coherence
+from cosim.correlation.spectral import complex_lines, phase_coherence
 
 if TYPE_CHECKING:
-    from .effects import Proposal
-    from .loop import Correlator
-    from .residual import Evaluation
+    from cosim.correlation.effects import Proposal
+    from cosim.correlation.loop import Correlator
+    from cosim.correlation.residual import Evaluation
 
 ON_BOUND = 0.005         # a value within this share of its range from a bound is on the bound
 MIN_EXPLAINED = 0.5      # share of its own residual (fit window) an effect must explain
@@ -108,7 +108,7 @@ def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, 
                         ) -> str | None:
     """None if no whole-record error gets worse (the NRMSE only where ``nrmse_test``:
     :attr:`cosim.correlation.effects.Effect.nrmse_test`)."""
-    from .report import errors
+    from cosim.correlation.report import errors
 
     eb = errors(ctx, before)[ctx.primary]
     ea = errors(ctx, after)[ctx.primary]

@@ -28,16 +28,16 @@ from pathlib import Path
 import numpy as np
 from scipy import signal
 
-from ..errors import InputError
-from ..records import Record
-from ..scenario import load_scenario, use_fmu_dir
-from . import criteria, falsify
-from .effects import BearingGeometry, DriveFrequencies, Effect, Fit, Proposal, catalogue
-from .fit import transfer_error
-from .operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
-from .residual import Evaluation, Window
-from .runner import ModelRunner
-from .spectral import align_delay, detection_threshold, floor_psd, resonance_frequency
+from cosim.analysis.records import Record
+from cosim.correlation import criteria, falsify
+from cosim.correlation.effects import BearingGeometry, DriveFrequencies, Effect, Fit, Proposal, catalogue
+from cosim.correlation.fit import transfer_error
+from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
+from cosim.correlation.residual import Evaluation, Window
+from cosim.correlation.runner import ModelRunner
+from cosim.correlation.spectral import align_delay, detection_threshold, floor_psd, resonance_frequency
+from cosim.errors import InputError
+from cosim.model.scenario import load_scenario, use_fmu_dir
 
 N_BROADBAND = 24  # log-spaced points of the line-free floor in the objective
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import InputError
-from ..records import Record
-from ..scenario import Scenario
+from cosim.analysis.records import Record
+from cosim.errors import InputError
+from cosim.model.scenario import Scenario
 
 ROLE_MODELS = {"sade": "Sade", "motor": "StepperMotor", "hd": "HarmonicDrive", "slip_ring": "SlipRing",
                "loads": "InterfaceLoads", "solar_array": "SolarArray"}

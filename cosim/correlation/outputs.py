@@ -9,11 +9,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..analysis import amplitude_spectrum
-from ..scenario import Scenario
+from cosim.analysis.spectra import amplitude_spectrum
+from cosim.model.scenario import Scenario
 
 if TYPE_CHECKING:
-    from .loop import Correlator
+    from cosim.correlation.loop import Correlator
 
 
 def _toml_value(v) -> str:

@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..analysis import DEFAULT_BANDS, power_spectral_density
-from .spectral import complex_lines
+from cosim.analysis.spectra import DEFAULT_BANDS, power_spectral_density
+from cosim.correlation.spectral import complex_lines
 
 if TYPE_CHECKING:
-    from .loop import Correlator
-    from .residual import Evaluation
+    from cosim.correlation.loop import Correlator
+    from cosim.correlation.residual import Evaluation
 
 
 def errors(cor: Correlator, ev: Evaluation, lines: list[float] | None = None) -> dict:

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..analysis import amplitude_spectrum, noise_floor
-from .spectral import complex_lines, floor_psd
+from cosim.analysis.spectra import amplitude_spectrum, noise_floor
+from cosim.correlation.spectral import complex_lines, floor_psd
 
 
 class Window:

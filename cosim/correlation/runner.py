@@ -17,14 +17,14 @@ from pathlib import Path
 import numpy as np
 from scipy import signal
 
-from ..errors import InputError
-from ..scenario import load_scenario, use_fmu_dir
-from .operating import OperatingPoint
+from cosim.correlation.operating import OperatingPoint
+from cosim.errors import InputError
+from cosim.model.scenario import load_scenario, use_fmu_dir
 
 
 def run_job(job: dict) -> dict:
     """Worker: run one model variant and return the recorded load channels (high rate)."""
-    from ..master import run_scenario
+    from cosim.engine.master import run_scenario
 
     sc = load_scenario(job["scenario"], job["overrides"])
     if job.get("fmu_dir"):

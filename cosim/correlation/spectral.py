@@ -12,7 +12,7 @@ import numpy as np
 from scipy import signal
 from scipy.ndimage import median_filter, uniform_filter1d
 
-from ..analysis import power_spectral_density
+from cosim.analysis.spectra import power_spectral_density
 
 
 def complex_lines(x: np.ndarray, fs: float, freqs, t0: float = 0.0) -> np.ndarray:

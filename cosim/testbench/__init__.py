@@ -10,8 +10,8 @@ Two generators, so that the loop meets both cases a test engineer meets:
   the case of real hardware, which is never our model.
 """
 
-from .emulator import EmulatedFacility, ModellingChoices, emulate, emulate_record
-from .model_records import Facility, TestPoint, make_record
+from cosim.testbench.emulator import EmulatedFacility, ModellingChoices, emulate, emulate_record
+from cosim.testbench.model_records import Facility, TestPoint, make_record
 
 __all__ = ["EmulatedFacility", "Facility", "ModellingChoices", "TestPoint", "emulate", "emulate_record",
            "make_record"]

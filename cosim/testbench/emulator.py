@@ -2,7 +2,7 @@
 
 A monolithic model of the breadboard (SADE drive electronics -> 2-phase hybrid stepper -> Harmonic
 Drive 1:160 with compliant flexspline and output body + rigid dummy inertia -> slip ring), written
-independently of the FMUs (it imports none of ``fmus_src``, pythonfmu, fmpy or ``cosim.master``;
+independently of the FMUs (it imports none of ``fmus_src``, pythonfmu, fmpy or ``cosim.engine.master``;
 only the dataclasses :class:`TestPoint` and :class:`Facility` and the record writer come from
 ``record_io``, which imports nothing of the co-simulation stack).  It is the same physical system
 as the FMU model (paper Eq. 1-3, Taghirad & Belanger's Harmonic Drive) with different modelling choices wherever the
@@ -133,9 +133,8 @@ import numpy as np
 from scipy import signal
 
 import cosim
-
-from . import emulator_core
-from .record_io import Facility, TestPoint, write_record
+from cosim.testbench import emulator_core
+from cosim.testbench.record_io import Facility, TestPoint, write_record
 
 PARAMS_FILE = Path(cosim.__file__).resolve().parents[1] / "scenarios" / "params" / "septa24_nominal.toml"
 SECTIONS = {"sade": "sade", "motor": "motor", "hd": "harmonic_drive", "slip_ring": "slip_ring"}

@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 from scipy import signal
 
-from ..correlation import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
-from ..errors import InputError
-from ..master import run_scenario
-from ..scenario import load_scenario
-from .record_io import Facility, TestPoint, write_record
+from cosim.correlation import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
+from cosim.engine.master import run_scenario
+from cosim.errors import InputError
+from cosim.model.scenario import load_scenario
+from cosim.testbench.record_io import Facility, TestPoint, write_record
 
 
 def nominal_value(sc, unit: str, name: str) -> float:
@@ -52,7 +52,7 @@ def make_record(stem: str | Path, point: TestPoint | None = None, hidden: dict |
     path = Path(scenario) if scenario else SCENARIO_DIR / CONFIGURATIONS[point.configuration]
     sc = load_scenario(path)
     if fmu_dir:
-        from ..scenario import use_fmu_dir
+        from cosim.model.scenario import use_fmu_dir
 
         use_fmu_dir(sc, Path(fmu_dir))
     roles = unit_roles(sc)
@@ -76,7 +76,7 @@ def make_record(stem: str | Path, point: TestPoint | None = None, hidden: dict |
         over[f"{roles['loads']}.mount_frequency"] = facility.mount_frequency
         over[f"{roles['loads']}.mount_damping"] = facility.mount_damping
     over["experiment.stop"] = point.drive_time + point.duration + 0.05
-    from ..scenario import apply_overrides
+    from cosim.model.scenario import apply_overrides
 
     apply_overrides(sc, over)
     col = f"{roles['loads']}.Tz"

@@ -72,7 +72,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from .errors import InputError
+from cosim.errors import InputError
 
 # ECSS-E-ST-33-01C Table 4-2 (minimum uncertainty factors of the components of resistance).
 FACTORS = {

@@ -1,7 +1,7 @@
 """Units: one interface over FMI 2.0 and FMI 3.0 co-simulation FMUs (through fmpy).
 
 A :class:`Unit` owns one FMU instance for its whole life: extraction into a private
-folder (:mod:`cosim.fmu_archive`), instantiation, parameters before initialisation,
+folder (:mod:`cosim.fmi.archive`), instantiation, parameters before initialisation,
 initialisation, stepping, state get/set, termination and freeing (idempotent, also after
 errors).  The step loop uses a fast path: the value references of the connected inputs and
 recorded outputs are preallocated ctypes arrays and their values live in numpy arrays whose
@@ -23,8 +23,8 @@ import numpy as np
 from fmpy import read_model_description
 from fmpy.model_description import ModelDescription
 
-from .errors import InputError, UnitFailure
-from .fmu_archive import check_archive, check_binary, read_model_description_xml, safe_extract
+from cosim.errors import InputError, UnitFailure
+from cosim.fmi.archive import check_archive, check_binary, read_model_description_xml, safe_extract
 
 FMI_OK_MAX = 1  # ok, warning
 FMI_ERROR = 3
@@ -381,7 +381,7 @@ class Unit:
         self.time = t + h
 
     def raw_fmi2(self) -> dict:
-        """Addresses for a native step loop (cosim.steploop) of this bound FMI 2.0 unit: the
+        """Addresses for a native step loop (cosim.engine.steploop) of this bound FMI 2.0 unit: the
         component, fmi2SetReal / fmi2DoStep / fmi2GetReal, the value-reference arrays, and the
         ``noSetFMUStatePriorToCurrentPoint`` flag of its doStep calls."""
         if not self.fmi_version.startswith("2"):

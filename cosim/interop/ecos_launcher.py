@@ -1,6 +1,6 @@
 """Launcher of the Ecos engine's command-line simulator for our SSPs and FMUs.
 
-    python -m cosim.ecos_launcher simulate --path SYSTEM.ssp --stepSize 1e-4 --stopTime 1 \\
+    python -m cosim.interop.ecos_launcher simulate --path SYSTEM.ssp --stepSize 1e-4 --stopTime 1 \\
         --parameterSet scenario
     cosim-ecos simulate ...            (the same, as a console script)
 
@@ -25,7 +25,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .errors import CosimError
+from cosim.errors import CosimError
 
 
 class EcosError(CosimError):
@@ -81,7 +81,7 @@ def ecos_binary() -> Path:
 
 def preload_env(env: dict[str, str] | None = None) -> dict[str, str]:
     """``env`` (default: this process's) with this interpreter's libpython in ``LD_PRELOAD``."""
-    from .pyshim import libpython
+    from cosim.interop.pyshim import libpython
 
     env = dict(os.environ if env is None else env)
     lib, _ = libpython()

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import (
+from cosim.analysis.records import LOAD_CHANNELS
+from cosim.analysis.spectra import (
     DEFAULT_BANDS,
     analyze,
     channel_results,
@@ -15,8 +16,7 @@ from .analysis import (
     strip_spectra,
     uniform_channels,
 )
-from .errors import InputError
-from .records import LOAD_CHANNELS
+from cosim.errors import InputError
 
 
 def _json_default(o):
@@ -66,7 +66,7 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
     time, channels = uniform_channels(time, channels)  # variable step (ECCO): resample
     res = analyze(time, channels, bands, requirement, settle_time)
     if figures:
-        from .plots import plot_channel
+        from cosim.analysis.plots import plot_channel
 
         sel = time >= time[0] + settle_time
         for ch, r in channel_results(res).items():

@@ -32,10 +32,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import steploop
-from .errors import InputError, UnitFailure
-from .system import System
-from .units import FMI_OK_MAX, check_all_outputs
+from cosim.engine import steploop
+from cosim.errors import InputError, UnitFailure
+from cosim.fmi.unit import FMI_OK_MAX, check_all_outputs
+from cosim.model.system import System
 
 
 @dataclass
@@ -232,7 +232,7 @@ class Master:
             if c.dst_unit in self.ft_units and pos[c.src_unit] >= pos[c.dst_unit]:
                 late.add(c.dst_unit)
         self.gs_refresh = [u for u in self.topo if u.name in late]
-        self.step_loop = "python"  # which loop ran the last run: "native" (cosim.steploop) or "python"
+        self.step_loop = "python"  # which loop ran the last run: "native" (cosim.engine.steploop) or "python"
         self.step_loop_note = ""  # why not native, when it could have been
         self._started = False
 
@@ -469,7 +469,7 @@ class Master:
         self.step_loop = "native" if native is not None else "python"
         err_state = np.seterr(all="ignore")  # an overflowing unit is caught by the NaN/Inf guard
         try:
-            while native is not None and k < n_steps:  # blocks of steps in C (cosim.steploop)
+            while native is not None and k < n_steps:  # blocks of steps in C (cosim.engine.steploop)
                 if interrupted["flag"]:
                     raise KeyboardInterrupt
                 n = min(n_steps - k, 1024 if batch is None else batch.size - batch.j)
@@ -597,7 +597,7 @@ class Master:
         return 1
 
     def _native_loop(self, rec_idx: np.ndarray, dec: int, ncol: int, batch: _BondBatch | None):
-        """The plan of the single-rate loop in C (cosim.steploop), or None (the Python loop runs):
+        """The plan of the single-rate loop in C (cosim.engine.steploop), or None (the Python loop runs):
         an FMI 3 unit, no compiler, or ``COSIM_STEP_LOOP=python``."""
         if any(not u.fmi_version.startswith("2") for u in self.order):
             self.step_loop_note = "an FMI 3.0 unit: the native loop calls FMI 2.0"

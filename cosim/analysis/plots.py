@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import MASK_AXES, Requirement
-from .records import CHANNEL_UNITS
+from cosim.analysis.records import CHANNEL_UNITS
+from cosim.analysis.spectra import MASK_AXES, Requirement
 
 
 def _plt():
@@ -66,7 +66,7 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
     plt.close(fig)
     files.append(path)
 
-    from .analysis import cumulative_rms
+    from cosim.analysis.spectra import cumulative_rms
 
     fig, ax = plt.subplots(figsize=(8, 4))
     sel = f_p > 0

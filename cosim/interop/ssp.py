@@ -4,7 +4,7 @@ Export (:func:`export_ssp`) writes one ``.ssp`` archive::
 
     SystemStructure.ssd        components, connectors (type, unit), connections (linear
                                transformations), units, default experiment + master annotation
-    resources/NAME.fmu         the FMUs (pythonfmu FMUs with the libpython shim, cosim.pyshim)
+    resources/NAME.fmu         the FMUs (pythonfmu FMUs with the libpython shim, cosim.interop.pyshim)
     resources/parameters.ssv   the scenario's parameter values, bound to the system
                                (names ``unit.parameter``)
     resources/analysis/...     the requirement mask named by [analysis], if any
@@ -14,11 +14,11 @@ component-level bindings and applies a parameter set only when it is named, ever
 also carries the same values inline as the parameter set ``scenario`` (``ecos simulate
 --parameterSet scenario``).  Master settings SSP 1.0 cannot hold (macro step, algorithm,
 order, rates, extrapolation, tolerances, recorded variables, analysis) go into the default
-experiment's annotation ``org.sada-cosim.master``.
+experiment's annotation ``org.sada-cosim.engine.master``.
 
 Import (:func:`load_ssp`) reads any SSP 1.0 file with fmpy's reader (schema validation on),
 completes what that reader drops (linear transformations, the default experiment, connector
-kinds) from the XML, and returns a :class:`cosim.scenario.Scenario`.  Unsupported content
+kinds) from the XML, and returns a :class:`cosim.model.scenario.Scenario`.  Unsupported content
 (nested systems, signal dictionaries, parameter mappings, non-linear transformations,
 connections to the system's own connectors, non-FMU components) is a clear
 :class:`InputError` naming the file and the element.
@@ -39,8 +39,8 @@ from pathlib import Path, PurePosixPath
 
 from lxml import etree
 
-from .errors import InputError
-from .scenario import ALGORITHMS, EXTRAPOLATIONS, Connection, Experiment, Scenario, UnitSpec, apply_overrides
+from cosim.errors import InputError
+from cosim.model.scenario import ALGORITHMS, EXTRAPOLATIONS, Connection, Experiment, Scenario, UnitSpec, apply_overrides
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 SSC_NS = "http://ssp-standard.org/SSP1/SystemStructureCommon"
@@ -48,7 +48,7 @@ SSV_NS = "http://ssp-standard.org/SSP1/SystemStructureParameterValues"
 SADA_NS = "urn:sada-cosim:ssp-annotation:1"
 NSMAP_SSD = {"ssd": SSD_NS, "ssc": SSC_NS, "ssv": SSV_NS}
 NS = {"ssd": SSD_NS, "ssc": SSC_NS, "ssv": SSV_NS, "sada": SADA_NS}
-ANNOTATION_TYPE = "org.sada-cosim.master"
+ANNOTATION_TYPE = "org.sada-cosim.engine.master"
 PARAMETER_SET = "scenario"
 FMU_TYPE = "application/x-fmu-sharedlibrary"
 SSV_TYPE = "application/x-ssp-parameter-set"
@@ -85,10 +85,10 @@ def export_ssp(sc: Scenario, out: str | Path, shim: bool = True) -> Path:
     """Write scenario ``sc`` as an SSP 1.0 archive ``out``; return its path.
 
     ``shim``: give pythonfmu FMUs the libpython shim so that non-Python hosts load them
-    (cosim.pyshim; needs gcc; without it a warning is issued and the FMUs are copied as they are).
+    (cosim.interop.pyshim; needs gcc; without it a warning is issued and the FMUs are copied as they are).
     """
-    from .pyshim import ShimError, read_entries, shim_entries, write_entries
-    from .units import Unit
+    from cosim.fmi.unit import Unit
+    from cosim.interop.pyshim import ShimError, read_entries, shim_entries, write_entries
 
     out = Path(out)
     if out.suffix.lower() != ".ssp":
@@ -120,7 +120,7 @@ def export_ssp(sc: Scenario, out: str | Path, shim: bool = True) -> Path:
                 entries = shim_entries(entries)
             except ShimError as exc:
                 warnings.warn(f"{src.name}: exported without the libpython shim ({exc}); non-Python hosts "
-                              "need LD_PRELOAD of libpython (python -m cosim.ecos_launcher)", stacklevel=2)
+                              "need LD_PRELOAD of libpython (python -m cosim.interop.ecos_launcher)", stacklevel=2)
                 shim = False
         files[cand] = write_entries(entries)
 
@@ -581,7 +581,7 @@ def _check_experiment(exp: Experiment, units, record, decimation: int, file: str
 
 def load_any(path: str | Path, overrides: dict[str, object] | None = None) -> Scenario:
     """A scenario from a TOML file or an SSP archive (by suffix)."""
-    from .scenario import load_scenario
+    from cosim.model.scenario import load_scenario
 
     p = Path(path)
     if p.suffix.lower() == ".ssp":

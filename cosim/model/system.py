@@ -15,9 +15,9 @@ import difflib
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import InputError
-from .scenario import Connection, Scenario
-from .units import Unit
+from cosim.errors import InputError
+from cosim.fmi.unit import Unit
+from cosim.model.scenario import Connection, Scenario
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .master import RunResult
+from cosim.engine.master import RunResult
 
 
 def write_csv(result: RunResult, path: Path) -> Path:
@@ -58,7 +58,7 @@ def run_metadata(result: RunResult, scenario) -> dict:
         "rejected_steps": result.rejected_steps,
         "iterations": result.iterations,
         "wall_time_s": result.wall_time,
-        "step_loop": result.metadata.get("step_loop"),  # "native" (cosim.steploop) or "python"
+        "step_loop": result.metadata.get("step_loop"),  # "native" (cosim.engine.steploop) or "python"
         "units": result.metadata.get("units"),
         "bonds": result.bond_summary,
     }

@@ -1,6 +1,6 @@
 /* Native block of fixed macro steps for the single-rate Jacobi / Gauss-Seidel loops.
  *
- * cosim/steploop.py compiles this file with gcc on first use and calls run_block() through
+ * cosim/engine/steploop.py compiles this file with gcc on first use and calls run_block() through
  * ctypes with the GIL held (pythonfmu FMUs run their Python slaves in this process and take
  * the GIL themselves).  It makes exactly the FMI 2.0 calls the Python loops make, in the same
  * order and with the same values, and does the master's per-step bookkeeping (NaN/Inf guard,

@@ -632,7 +632,7 @@ def nrmse(x: np.ndarray, ref: np.ndarray) -> float:
 def reference_for_scenario(path: str | Path, t_end: float, h_out: float | None = None,
                            overrides: dict | None = None, **kw) -> ReferenceResult:
     """Convenience: load a scenario (with overrides) and run the reference on its grid."""
-    from .scenario import load_scenario
+    from cosim.model.scenario import load_scenario
 
     sc = load_scenario(path, overrides)
     return simulate_breadboard_reference(params_from_scenario(sc), t_end,

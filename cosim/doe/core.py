@@ -51,8 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .scenario import Scenario, apply_overrides, find_line, load_scenario
+from cosim.errors import InputError
+from cosim.model.scenario import Scenario, apply_overrides, find_line, load_scenario
 
 DESIGNS = ("full_factorial", "latin_hypercube", "monte_carlo")
 TOP_KEYS = {"title", "description", "scenario", "design", "seed", "n", "base", "factor", "monte_carlo",
@@ -302,7 +302,7 @@ def load_doe(path: str | Path) -> DoeSpec:
     mot = raw.get("motorization", {"enabled": True})
     if not isinstance(mot, dict):
         raise err("[motorization] must be a table", "motorization")
-    from .motorization import MotorizationSettings
+    from cosim.analysis.motorization import MotorizationSettings
 
     try:
         MotorizationSettings.from_dict(mot)
@@ -498,7 +498,7 @@ def _fmu_variables(path: Path) -> dict | None:
         md = read_model_description(str(path), validate=False)
     except Exception:
         return None
-    from .motorization import _typed
+    from cosim.analysis.motorization import _typed
 
     return {v.name: (_typed(v.start, v.type) if v.start is not None else None, v.causality, v.type)
             for v in md.modelVariables}
@@ -511,7 +511,7 @@ def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dic
     base_over.update(overrides or {})
     sc = load_scenario(spec.scenario_path)
     if fmu_dir:
-        from .scenario import use_fmu_dir
+        from cosim.model.scenario import use_fmu_dir
 
         use_fmu_dir(sc, Path(fmu_dir))
     try:
@@ -579,7 +579,7 @@ def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dic
         settings["requirement"] = str((sc.path.parent / settings["requirement"]).resolve())
     settings.update(spec.analysis)
     settings.setdefault("metric", "peak")
-    from .report import analysis_settings
+    from cosim.analysis.report import analysis_settings
 
     try:
         analysis_settings({k: v for k, v in settings.items() if k != "metric"}, Path("/"))
@@ -603,7 +603,7 @@ def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dic
 def make_tasks(plan: DoePlan, ids: list[int]) -> list[dict]:
     """One task per run: everything a worker needs, files included (the requirement is loaded here,
     the parameter sets are in the scenario), so a remote dask worker needs only the FMUs."""
-    from .report import analysis_settings
+    from cosim.analysis.report import analysis_settings
 
     resolved = analysis_settings({k: v for k, v in plan.analysis.items() if k != "metric"}, Path("/"))
     return [{"run_id": i, "values": plan.runs[i], "scenario": plan.scenario, "analysis": resolved,
@@ -630,7 +630,7 @@ def _test_hook(run_id: int) -> None:
 
 
 def _pick_channels(columns, data, wanted):
-    from .report import load_channels_of
+    from cosim.analysis.report import load_channels_of
 
     auto = load_channels_of(columns, data, None)
     if not wanted:
@@ -658,7 +658,7 @@ def execute_run(task: dict) -> dict:
         sc = copy.deepcopy(task["scenario"])
         apply_overrides(sc, task["values"])
         if task.get("motorization") is not None:
-            from .motorization import analyze_scenario
+            from cosim.analysis.motorization import analyze_scenario
 
             try:
                 mres = analyze_scenario(sc, task.get("spreads"), task["motorization"])
@@ -667,7 +667,7 @@ def execute_run(task: dict) -> dict:
                 raise
             except Exception as exc:  # the analysis of a strange unit set must not lose the run
                 report["motorization"] = {"error": f"{type(exc).__name__}: {exc}"}
-        from .master import run_scenario
+        from cosim.engine.master import run_scenario
 
         res = run_scenario(sc, progress=False)
         report["result"] = {"completed": res.completed, "stop_reason": res.stop_reason, "steps": res.steps,
@@ -688,7 +688,7 @@ def execute_run(task: dict) -> dict:
 
 
 def _analyse(res, settings: tuple):
-    from .analysis import analyze, channel_results, strip_spectra, uniform_channels
+    from cosim.analysis.spectra import analyze, channel_results, strip_spectra, uniform_channels
 
     bands, requirement, settle, wanted = settings
     channels = _pick_channels(res.columns, res.data, wanted)
@@ -726,7 +726,8 @@ def _crashed(task: dict, exitcode) -> dict:
 # Modules a run imports lazily: a worker imports them while the parent plans the sweep, so its
 # first run does not pay for them (scipy.signal alone is about half a second).  Not pythonfmu:
 # the FMUs import their own bundled copy from their resources folder.
-WARM_MODULES = ("cosim.master", "cosim.motorization", "cosim.analysis", "cosim.report", "cosim.records",
+WARM_MODULES = ("cosim.engine.master", "cosim.analysis.motorization", "cosim.analysis.spectra", "cosim.analysis.report",
+                "cosim.analysis.records",
                 "fmpy.fmi2", "fmpy.fmi3", "fmpy.validation", "lxml.etree", "scipy.integrate", "xml.dom.minidom")
 
 
@@ -744,7 +745,7 @@ class _ExtractionCache:
     """Per worker process: every FMU archive is checked and extracted once (keyed by the SHA-256 of
     its bytes); each run gets a fresh private copy of that extraction.
 
-    Installed in place of :func:`cosim.fmu_archive.safe_extract` as :mod:`cosim.units` uses it, in the
+    Installed in place of :func:`cosim.fmi.archive.safe_extract` as :mod:`cosim.fmi.unit` uses it, in the
     pool's worker processes only.  A run still gets its own folder (new path: the FMU's shared library
     is loaded afresh, and what an FMU writes into its folder is gone after the run, as before); only
     the zip checks and the decompression are done once.  The pristine extraction is made from the
@@ -799,7 +800,7 @@ def _worker_main(conn, cache_root: str | None = None) -> None:
         pass
     _warm_up()
     if cache_root:
-        from . import units
+        from cosim.fmi import unit as units
 
         units.safe_extract = _ExtractionCache(Path(cache_root), units.safe_extract)
     while True:
@@ -1136,7 +1137,7 @@ def band_label(lo: float, hi: float) -> str:
 
 
 def _channels_of(results: list[dict], wanted) -> list[str]:
-    from .records import LOAD_CHANNELS
+    from cosim.analysis.records import LOAD_CHANNELS
 
     seen = []
     for r in results:
@@ -1151,7 +1152,7 @@ def _channels_of(results: list[dict], wanted) -> list[str]:
 
 def layout(plan: DoePlan, results: dict[int, dict]) -> tuple[list, object, list[str]]:
     """Bands, requirement and channels of the summary (channels: those the finished runs analysed)."""
-    from .report import analysis_settings
+    from cosim.analysis.report import analysis_settings
 
     bands, requirement, _, wanted = analysis_settings({k: v for k, v in plan.analysis.items() if k != "metric"},
                                                       Path("/"))
@@ -1326,9 +1327,9 @@ def _run_label(plan: DoePlan, params: dict, run_id: int) -> str:
 
 def write_figures(plan: DoePlan, out: Path, rows: list[dict], channels: list[str], sens: dict) -> list[Path]:
     """Overlay of the runs' spectra per band (paper Figs. 15-18), waterfall, band levels per factor."""
-    from .plots import _plt
-    from .records import CHANNEL_UNITS
-    from .report import analysis_settings
+    from cosim.analysis.plots import _plt
+    from cosim.analysis.records import CHANNEL_UNITS
+    from cosim.analysis.report import analysis_settings
 
     plt = _plt()
     bands, requirement, _, _ = analysis_settings({k: v for k, v in plan.analysis.items() if k != "metric"}, Path("/"))
@@ -1383,7 +1384,7 @@ def write_figures(plan: DoePlan, out: Path, rows: list[dict], channels: list[str
                                 label=_run_label(plan, params[rid], rid) if legend else None)
             axis = None
             if requirement is not None:
-                from .analysis import MASK_AXES
+                from cosim.analysis.spectra import MASK_AXES
 
                 axis = MASK_AXES.get(ch)
                 for b in requirement.bands:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from cosim.errors import InputError
 
 LOAD_CHANNELS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 CHANNEL_UNITS = {"Fx": "N", "Fy": "N", "Fz": "N", "Tx": "N.m", "Ty": "N.m", "Tz": "N.m"}
@@ -129,7 +129,7 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
     channels = {h: data[:, j] for j, h in enumerate(header) if j > 0}
     sidecar = read_sidecar(path, required=require_sidecar)
     if sidecar:
-        from .scenario import find_line
+        from cosim.model.scenario import find_line
 
         side = path.with_suffix(".toml")
         text = _sidecar_text(side)
@@ -194,7 +194,7 @@ def read_sidecar(csv_path: Path, required: bool = False) -> dict:
 
     Unknown keys are kept and ignored.  Known keys must have the documented type whenever they
     are present; with ``required`` the keys of :data:`SIDECAR_REQUIRED` must be present."""
-    from .scenario import find_line
+    from cosim.model.scenario import find_line
 
     side = Path(csv_path).with_suffix(".toml")
     try:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage, signal
 
-from .errors import InputError
+from cosim.errors import InputError
 
 DEFAULT_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 100.0), (100.0, 500.0))
 MASK_AXES = {"Tz": "Tz", "Tx": "Txy", "Ty": "Txy", "Fx": "F", "Fy": "F", "Fz": "F"}

@@ -24,7 +24,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError
+from cosim.errors import InputError
 
 ALGORITHMS = ("jacobi", "gauss-seidel", "iterative", "ecco")
 EXTRAPOLATIONS = ("zoh", "linear")
@@ -329,7 +329,7 @@ def check_analysis(analysis: dict, base: Path, path: Path, text: str) -> None:
         raise err("analysis.channels must be a list of recorded column names", "channels")
     req = analysis.get("requirement")
     if req is not None:
-        from .analysis import load_requirement
+        from cosim.analysis.spectra import load_requirement
 
         load_requirement(_path(base, req, "analysis.requirement", path, find_line(text, "analysis", "requirement")))
 

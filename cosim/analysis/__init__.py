@@ -1,0 +1,1 @@
+"""Analysis layer: records, results files, spectra, requirement reports, figures, motorization margins."""

@@ -1,0 +1,1 @@
+"""Design of experiments: sweeps of a scenario over parameters, sensitivity, margins."""

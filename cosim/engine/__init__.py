@@ -1,0 +1,1 @@
+"""Engine layer: the execution of a system (master algorithms, the native step loop)."""

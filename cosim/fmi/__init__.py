@@ -1,0 +1,1 @@
+"""FMI layer: defensive archive extraction, the model-description reader, one unit class per FMI version."""

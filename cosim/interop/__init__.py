@@ -1,0 +1,1 @@
+"""Interoperability: SSP import/export, composite FMU, the Python shim, the Ecos engine launcher."""

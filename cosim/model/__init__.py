@@ -1,0 +1,1 @@
+"""Model layer: the scenario (TOML) and the system it defines (units, connections, bonds, checks)."""

@@ -1,0 +1,1 @@
+"""Verification: the monolithic reference model the co-simulation is checked against."""
