@@ -34,20 +34,23 @@ VOLATILE = {"wall_time_s", "elapsed_s", "real_time_factor", "created", "path", "
             "written", "host", "python", "platform", "versions"}
 
 
-def _strip(obj):
-    """The report without what legitimately differs between two runs (times, paths, versions)."""
+def _strip(obj, tree: str):
+    """The report without what legitimately differs between two runs (times, versions) and with
+    the checkout's own path written as ``<tree>`` (the two trees live in different folders)."""
     if isinstance(obj, dict):
-        return {k: _strip(v) for k, v in obj.items() if k not in VOLATILE}
+        return {k: _strip(v, tree) for k, v in obj.items() if k not in VOLATILE}
     if isinstance(obj, list):
-        return [_strip(v) for v in obj]
+        return [_strip(v, tree) for v in obj]
+    if isinstance(obj, str):
+        return obj.replace(tree, "<tree>")
     return obj
 
 
-def collect(tree: Path, stop: float, out: Path) -> dict[str, dict[str, str]]:
+def collect(tree: Path, stop: float, out: Path, scenarios=SCENARIOS) -> dict[str, dict[str, str]]:
     """Run every scenario x algorithm with the CLI of ``tree``; digest of each run's outputs."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     digests: dict[str, dict[str, str]] = {}
-    for sc in SCENARIOS:
+    for sc in scenarios:
         for alg in ALGORITHMS:
             key = f"{sc} [{alg}]"
             d = out / f"{Path(sc).stem}_{alg}"
@@ -61,7 +64,7 @@ def collect(tree: Path, stop: float, out: Path) -> dict[str, dict[str, str]]:
             rep = json.loads((d / "report.json").read_text())
             digests[key] = {
                 "results.csv": hashlib.sha256((d / "results.csv").read_bytes()).hexdigest(),
-                "report.json": hashlib.sha256(json.dumps(_strip(rep), sort_keys=True).encode()).hexdigest(),
+                "report.json": hashlib.sha256(json.dumps(_strip(rep, str(tree)), sort_keys=True).encode()).hexdigest(),
             }
             print(f"  {tree.name}: {key}", flush=True)
     return digests
@@ -71,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--before", default="HEAD~1", help="commit to compare with (default HEAD~1)")
     ap.add_argument("--stop", type=float, default=0.5, help="simulated seconds of each run (default 0.5)")
+    ap.add_argument("--results-only", action="store_true",
+                    help="compare results.csv only (for a change that alters the report on purpose)")
+    ap.add_argument("--scenario", action="append", help="only this scenario (repeatable; default: all six)")
     args = ap.parse_args(argv)
     if not (ROOT / "build" / "fmus").is_dir() or not (ROOT / "build" / "third_party").is_dir():
         sys.exit("build the FMUs first: python3 build_fmus.py && python3 third_party/build_third_party.py")
@@ -80,16 +86,20 @@ def main(argv: list[str] | None = None) -> int:
         subprocess.run(["git", "worktree", "add", "--detach", str(old), args.before], cwd=ROOT, check=True,
                        capture_output=True)
         (old / "build").symlink_to(ROOT / "build")  # the same FMUs (ours and the third-party ones)
-        before = collect(old, args.stop, tmp / "out_before")
-        after = collect(ROOT, args.stop, tmp / "out_after")
+        chosen = tuple(args.scenario) if args.scenario else SCENARIOS
+        before = collect(old, args.stop, tmp / "out_before", chosen)
+        after = collect(ROOT, args.stop, tmp / "out_after", chosen)
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=ROOT, capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
     bad = 0
     for key in before:
-        same = before[key] == after.get(key)
+        b, a = before[key], after.get(key, {})
+        if args.results_only:
+            b, a = b.get("results.csv", b), a.get("results.csv", a)
+        same = b == a
         bad += not same
-        change = "" if same else f"  {before[key]} -> {after.get(key)}"
+        change = "" if same else f"  {b} -> {a}"
         print(f"{'identical' if same else 'DIFFERENT'}  {key}{change}")
     print(f"{len(before) - bad}/{len(before)} runs identical to {args.before}")
     return 1 if bad else 0

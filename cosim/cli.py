@@ -39,7 +39,9 @@ def _parse_set(items: list[str]) -> dict[str, object]:
 
 
 def cmd_run(args) -> int:
+    from cosim.analysis.records import CHANNEL_UNITS
     from cosim.analysis.report import analysis_settings, load_channels_of, write_analysis
+    from cosim.analysis.requirements import verdict_line
     from cosim.analysis.results import write_results
     from cosim.engine.master import run_scenario
     from cosim.model.scenario import load_scenario
@@ -69,10 +71,11 @@ def cmd_run(args) -> int:
         bands, requirement, settle, wanted = analysis_settings(sc.analysis, sc.path.parent)
         if wanted:
             channels = load_channels_of(result.columns, result.data, wanted)
-        settle = min(settle, 0.5 * float(result.time[-1] - result.time[0]))
+        stopped = None if result.completed else (f"the run stopped early ({result.stop_reason}) at "
+                                                 f"{result.time[-1]:.4g} s of {sc.experiment.stop:g} s")
         report = write_analysis(result.time, channels, out, bands, requirement, settle,
                                 figures=not args.no_figures, title=sc.path.stem, name="report.json",
-                                extra={"run": meta})
+                                extra={"run": meta}, not_evaluated=stopped)
     else:
         (out / "report.json").write_text(json.dumps(report, indent=2))
     print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall, "
@@ -80,12 +83,11 @@ def cmd_run(args) -> int:
     for ch, r in report.get("analysis", {}).items():
         if ch == "meta":
             continue
-        verdict = ""
-        if r.get("pass") is not None:
-            verdict = f", requirement {'PASS' if r['pass'] else 'FAIL'} (worst margin {r['worst_margin_db']:.1f} dB)"
+        verdict = verdict_line(r)
+        unit = CHANNEL_UNITS.get(ch, "")
         top = r["lines"][0] if r["lines"] else None
-        line = f", strongest line {top['amplitude']:.3g} at {top['freq_hz']:.4g} Hz" if top else ""
-        print(f"  {ch}: rms {r['rms']:.3g}{line}{verdict}")
+        line = f", strongest line {top['amplitude']:.3g} {unit} at {top['freq_hz']:.4g} Hz" if top else ""
+        print(f"  {ch}: rms {r['rms']:.3g} {unit}{line}" + (f", {verdict}" if verdict else ""))
     if not result.completed:
         print(f"error: {result.error} (results up to the failure are in {out})", file=sys.stderr)
         return 130 if result.stop_reason == "interrupted" else 1
@@ -93,8 +95,9 @@ def cmd_run(args) -> int:
 
 
 def cmd_analyze(args) -> int:
-    from cosim.analysis.records import read_record
+    from cosim.analysis.records import CHANNEL_UNITS, read_record
     from cosim.analysis.report import analysis_settings, write_analysis
+    from cosim.analysis.requirements import verdict_line
 
     rec = read_record(args.record)
     settings = {}
@@ -113,7 +116,9 @@ def cmd_analyze(args) -> int:
                          figures=not args.no_figures, title=rec.path.stem)
     for ch, r in res.items():
         if ch != "meta":
-            print(f"{rec.path.name} {ch}: rms {r['rms']:.3g}, {len(r['lines'])} lines")
+            verdict = verdict_line(r)
+            print(f"{rec.path.name} {ch}: rms {r['rms']:.3g} {CHANNEL_UNITS.get(ch, '')}, {len(r['lines'])} lines"
+                  + (f", {verdict}" if verdict else ""))
     return 0
 
 

@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
+from cosim.analysis.requirements import load_requirement, verdicts
 from cosim.analysis.spectra import (
     amplitude_spectrum,
     analyze,
     band_rms,
     find_lines,
-    load_requirement,
     power_spectral_density,
-    verdicts,
 )
 
 FS = 2000.0
@@ -104,3 +103,70 @@ def test_analyze_settle_time_drops_the_transient():
     x = np.where(t < 2.0, 1.0, 0.0) + 1e-3 * np.sin(2 * np.pi * 40 * t)
     res = analyze(t, {"Tz": x}, settle_time=2.0)
     assert res["Tz"]["rms"] == pytest.approx(1e-3 / np.sqrt(2), rel=1e-3)
+
+
+TABLE1 = ROOT / "scenarios" / "requirements" / "esmats2013_table1.toml"
+
+
+def _verdicts(x, channel="Tz", fs=FS, req=TABLE1):
+    r = analyze(np.arange(len(x)) / fs, {channel: x}, requirement=load_requirement(req))[channel]
+    return r, {(d["f_lo"], d["f_hi"]): d for d in r["verdicts"]}
+
+
+def test_band_below_the_window_resolution_is_not_evaluated_and_names_the_window_it_needs():
+    # 20 s flat-top window: the main lobe is 5 bins of 0.05 Hz, so lines below 0.25 Hz are not
+    # resolved; the [0.01:1] Hz band of Table 1 needs 5 / 0.01 = 500 s.
+    _, x = sine(1e-5, 10.0)
+    r, v = _verdicts(x)
+    low = v[(0.01, 1.0)]
+    assert low["status"] == "not evaluated" and low["pass"] is None
+    assert low["window_needed_s"] == pytest.approx(500.0) and "0.25 Hz" in low["reason"]
+    assert low["resolved_from_hz"] == pytest.approx(0.25)
+    assert v[(5.0, 20.0)]["status"] == "pass" and v[(5.0, 20.0)]["reason"] is None
+    # every other band passes, yet the channel is not a pass: one band was not evaluated
+    assert r["status"] == "not evaluated" and r["pass"] is None
+    assert r["worst_margin_db"] == pytest.approx(min(d["margin_db"] for d in r["verdicts"]
+                                                     if d["status"] == "pass"))
+
+
+def test_a_resolved_part_over_the_limit_fails_the_band_even_if_the_rest_is_unresolved():
+    _, x = sine(2e-4, 0.6)  # limit of [0.01:1] Hz is 5e-5 N.m; 0.6 Hz is resolved (> 0.25 Hz)
+    r, v = _verdicts(x)
+    assert v[(0.01, 1.0)]["status"] == "fail" and v[(0.01, 1.0)]["pass"] is False
+    assert v[(0.01, 1.0)]["margin_db"] == pytest.approx(20 * np.log10(5e-5 / 2e-4), abs=0.05)
+    assert r["status"] == "fail" and r["pass"] is False
+
+
+def test_identically_zero_channel_is_not_evaluated_with_no_sentinel_margin():
+    r, v = _verdicts(np.zeros(int(T * FS)), channel="Fz")
+    assert r["status"] == "not evaluated" and r["pass"] is None and r["worst_margin_db"] is None
+    for d in v.values():
+        assert d["status"] == "not evaluated" and d["margin_db"] is None and "identically zero" in d["reason"]
+
+
+def test_record_not_longer_than_twice_its_settle_time_is_not_evaluated():
+    t, x = sine(1e-5, 10.0)
+    r = analyze(t, {"Tz": x}, requirement=load_requirement(TABLE1), settle_time=15.0)
+    assert r["meta"]["settle_time_s"] == pytest.approx(0.5 * t[-1])
+    assert r["meta"]["settle_time_requested_s"] == 15.0 and "30 s" in r["meta"]["not_evaluated"]
+    assert {d["status"] for d in r["Tz"]["verdicts"]} == {"not evaluated"}
+    # a violation is still reported as what it is, with its level, but not as a verdict
+    assert all(d["level"] is not None for d in r["Tz"]["verdicts"] if d["f_lo"] >= 1.0)
+
+
+def test_a_short_flight_run_says_which_bands_were_not_evaluated(tmp_path, all_fmus):
+    # The 64-microstep flight scenario with --stop 0.01: 0.005 s after its settle time, no band of
+    # the mask can be a pass; before, the console said "requirement PASS (worst margin 999.0 dB)".
+    out = tmp_path / "short"
+    p = subprocess.run([sys.executable, "-m", "cosim", "run", str(ROOT / "scenarios/septa24_flight_microstep.toml"),
+                        "-o", str(out), "--stop", "0.01", "--no-figures", "--no-progress", "--fmu-dir",
+                        str(all_fmus)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "PASS" not in p.stdout and "999" not in p.stdout
+    assert "not evaluated" in p.stdout
+    rep = json.loads((out / "report.json").read_text())
+    for ch, r in rep["analysis"].items():
+        if ch == "meta":
+            continue
+        assert r["status"] in ("not evaluated", "fail"), (ch, r["status"])
+        assert all(d["margin_db"] is None or np.isfinite(d["margin_db"]) for d in r["verdicts"])

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.analysis.records import CHANNEL_UNITS
-from cosim.analysis.spectra import MASK_AXES, Requirement
+from cosim.analysis.requirements import MASK_AXES, Requirement
 
 
 def _plt():

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 
 from cosim.analysis.records import LOAD_CHANNELS
+from cosim.analysis.requirements import load_requirement
 from cosim.analysis.spectra import (
     DEFAULT_BANDS,
     analyze,
     channel_results,
-    load_requirement,
     strip_spectra,
     uniform_channels,
 )
@@ -58,13 +58,14 @@ def load_channels_of(columns: list[str], data: np.ndarray, wanted: list[str] | N
 
 def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: Path, bands=DEFAULT_BANDS,
                    requirement=None, settle_time: float = 0.0, figures: bool = True, title: str = "",
-                   name: str = "analysis.json", extra: dict | None = None) -> dict:
+                   name: str = "analysis.json", extra: dict | None = None,
+                   not_evaluated: str | None = None) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if not channels:
         raise InputError("no load channel (Fx, Fy, Fz, Tx, Ty, Tz) to analyse")
     time, channels = uniform_channels(time, channels)  # variable step (ECCO): resample
-    res = analyze(time, channels, bands, requirement, settle_time)
+    res = analyze(time, channels, bands, requirement, settle_time, not_evaluated)
     if figures:
         from cosim.analysis.plots import plot_channel
 

@@ -7,8 +7,7 @@
 - :func:`band_levels`: band RMS (PSD integral) and band peak (largest flat-top line).
 - :func:`find_lines`: spectral lines with their prominence over the local noise floor
   (running median of the amplitude spectrum).
-- :func:`verdicts`: requirement masks (``scenarios/requirements/*.toml``) per axis and band,
-  margin in dB = 20 log10(limit / level).
+- requirement masks and verdicts (pass, fail, not evaluated): :mod:`cosim.analysis.requirements`.
 
 Units: amplitudes in the channel's unit (N or N.m), PSD in unit^2/Hz, frequencies in Hz.
 """
@@ -16,17 +15,14 @@ Units: amplitudes in the channel's unit (N or N.m), PSD in unit^2/Hz, frequencie
 from __future__ import annotations
 
 import math
-import tomllib
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy import ndimage, signal
 
+from cosim.analysis.requirements import Requirement, channel_status, verdicts
 from cosim.errors import InputError
 
 DEFAULT_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 100.0), (100.0, 500.0))
-MASK_AXES = {"Tz": "Tz", "Tx": "Txy", "Ty": "Txy", "Fx": "F", "Fy": "F", "Fz": "F"}
 
 
 def amplitude_spectrum(x: np.ndarray, fs: float, window: str = "flattop",
@@ -136,64 +132,17 @@ def find_lines(f: np.ndarray, a: np.ndarray, min_prominence_db: float = 12.0, ma
     return lines[:max_lines]
 
 
-@dataclass
-class Requirement:
-    name: str
-    quantity: str
-    bands: list[dict]
-    path: Path | None = None
-
-
-def load_requirement(path: str | Path) -> Requirement:
-    """Read a requirement mask TOML (format of ``scenarios/requirements/*.toml``)."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError("requirement file not found", file=str(path)) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"TOML syntax error: {exc}", file=str(path)) from None
-    bands = data.get("band")
-    if not isinstance(bands, list) or not bands:
-        raise InputError("requirement has no [[band]] entries", file=str(path))
-    for i, b in enumerate(bands):
-        if "f_lo" not in b or "f_hi" not in b or not b["f_hi"] > b["f_lo"]:
-            raise InputError(f"band {i + 1}: needs f_lo < f_hi", file=str(path))
-    quantity = data.get("quantity", "fft_line_amplitude")
-    if quantity not in ("fft_line_amplitude", "band_rms"):
-        raise InputError(f"quantity {quantity!r} unknown (fft_line_amplitude | band_rms)", file=str(path))
-    return Requirement(data.get("name", path.stem), quantity, bands, path)
-
-
-def verdicts(channel: str, f_a, a, f_p, p, req: Requirement) -> list[dict]:
-    """Verdict per band for one channel: level, limit, margin (dB), pass/fail."""
-    axis = MASK_AXES.get(channel)
-    out = []
-    if axis is None:
-        return out
-    for b in req.bands:
-        limit = b.get(axis)
-        if limit is None:
-            continue
-        lo, hi = float(b["f_lo"]), float(b["f_hi"])
-        if req.quantity == "fft_line_amplitude":
-            sel = (f_a >= lo) & (f_a < hi) & (f_a > 0)
-            if not np.any(sel):
-                continue
-            i = int(np.argmax(np.where(sel, a, -1.0)))
-            level, f_at = float(a[i]), float(f_a[i])
-        else:
-            level, f_at = band_rms(f_p, p, lo, hi), None
-        margin = 20 * math.log10(limit / level) if level > 0 else math.inf
-        out.append({"f_lo": lo, "f_hi": hi, "limit": float(limit), "level": level, "freq_hz": f_at,
-                    "margin_db": margin if math.isfinite(margin) else 999.0, "pass": level <= limit})
-    return out
-
-
 def analyze_channel(x: np.ndarray, fs: float, bands=DEFAULT_BANDS, requirement: Requirement | None = None,
-                    channel: str = "", max_lines: int = 30, psd_resolution: float | None = None) -> dict:
-    """Full analysis of one channel: rms, lines, bands, verdicts (and the spectra)."""
+                    channel: str = "", max_lines: int = 30, psd_resolution: float | None = None,
+                    not_evaluated: str | None = None) -> dict:
+    """Full analysis of one channel: rms, lines, bands, verdicts (and the spectra).
+
+    ``not_evaluated``: a reason why no verdict of this window can be trusted (the run is shorter than
+    its settle time); an identically zero channel is not evaluated either (nothing models it).
+    """
     x = np.asarray(x, dtype=float)
+    if not_evaluated is None and not np.any(x):
+        not_evaluated = "channel identically zero: nothing in the model produces it"
     f_a, a = amplitude_spectrum(x, fs)
     f_p, p = power_spectral_density(x, fs, psd_resolution)
     bands = [b for b in bands if b[0] < fs / 2]
@@ -207,32 +156,46 @@ def analyze_channel(x: np.ndarray, fs: float, bands=DEFAULT_BANDS, requirement: 
         "frequency_resolution_hz": float(fs / len(x)),
     }
     if requirement is not None:
-        v = verdicts(channel, f_a, a, f_p, p, requirement)
+        v = verdicts(channel, f_a, a, f_p, p, requirement, not_evaluated)
+        status, worst = channel_status(v)
         res["verdicts"] = v
-        res["pass"] = all(d["pass"] for d in v) if v else None
-        res["worst_margin_db"] = min((d["margin_db"] for d in v), default=None)
+        res["status"] = status
+        res["pass"] = {"pass": True, "fail": False}.get(status)  # None: not evaluated or no mask axis
+        res["worst_margin_db"] = worst
     res["_spectra"] = (f_a, a, f_p, p)
     return res
 
 
 def analyze(time: np.ndarray, channels: dict[str, np.ndarray], bands=DEFAULT_BANDS,
-            requirement: Requirement | None = None, settle_time: float = 0.0) -> dict:
+            requirement: Requirement | None = None, settle_time: float = 0.0,
+            not_evaluated: str | None = None) -> dict:
     """Analyse every load channel after ``settle_time`` (s from the first sample).
+
+    A record no longer than twice its settle time is analysed over its second half, and its
+    verdicts are "not evaluated" (what it shows is the start-up transient, not the steady state);
+    so are they with a ``not_evaluated`` reason from the caller (a run that stopped early).
 
     Returns ``{"meta": {...}, CHANNEL: {rms, lines, bands, verdicts, ...}, ...}``.
     """
     time = np.asarray(time)
+    span = float(time[-1] - time[0])
+    requested, cut = settle_time, not_evaluated
+    if settle_time > 0 and span <= 2 * settle_time:
+        settle_time = 0.5 * span
+        cut = cut or (f"the {span:.4g} s record is not longer than twice its settle time {requested:g} s: "
+               f"its second half is a transient, run to at least {2 * requested:g} s")
     sel = time >= time[0] + settle_time
     if sel.sum() < 16:
         raise InputError(f"fewer than 16 samples after the settle time {settle_time} s")
     t = time[sel]
     fs = 1.0 / float(np.median(np.diff(t)))
     out = {"meta": {"sampling_rate_hz": fs, "duration_s": float(t[-1] - t[0]),
-                    "settle_time_s": settle_time, "window": "flattop",
+                    "settle_time_s": settle_time, "settle_time_requested_s": requested,
+                    "not_evaluated": cut, "window": "flattop",
                     "requirement": requirement.name if requirement else None,
                     "channels": list(channels)}}
     for name, x in channels.items():
-        out[name] = analyze_channel(np.asarray(x)[sel], fs, bands, requirement, name)
+        out[name] = analyze_channel(np.asarray(x)[sel], fs, bands, requirement, name, not_evaluated=cut)
     return out
 
 

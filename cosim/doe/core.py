@@ -695,7 +695,6 @@ def _analyse(res, settings: tuple):
     if not channels:
         raise InputError("the run recorded no load channel (Fx, Fy, Fz, Tx, Ty, Tz) to analyse")
     time_, channels = uniform_channels(res.time, channels)  # variable step (ECCO): resample
-    settle = min(settle, 0.5 * float(time_[-1] - time_[0]))
     full = analyze(time_, channels, bands, requirement, settle)
     f_max = max(hi for _, hi in bands) if bands else None
     spectra = {}
@@ -1384,7 +1383,7 @@ def write_figures(plan: DoePlan, out: Path, rows: list[dict], channels: list[str
                                 label=_run_label(plan, params[rid], rid) if legend else None)
             axis = None
             if requirement is not None:
-                from cosim.analysis.spectra import MASK_AXES
+                from cosim.analysis.requirements import MASK_AXES
 
                 axis = MASK_AXES.get(ch)
                 for b in requirement.bands:

@@ -329,7 +329,7 @@ def check_analysis(analysis: dict, base: Path, path: Path, text: str) -> None:
         raise err("analysis.channels must be a list of recorded column names", "channels")
     req = analysis.get("requirement")
     if req is not None:
-        from cosim.analysis.spectra import load_requirement
+        from cosim.analysis.requirements import load_requirement
 
         load_requirement(_path(base, req, "analysis.requirement", path, find_line(text, "analysis", "requirement")))
 
