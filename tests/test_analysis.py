@@ -170,3 +170,15 @@ def test_a_short_flight_run_says_which_bands_were_not_evaluated(tmp_path, all_fm
             continue
         assert r["status"] in ("not evaluated", "fail"), (ch, r["status"])
         assert all(d["margin_db"] is None or np.isfinite(d["margin_db"]) for d in r["verdicts"])
+
+
+def test_line_labels_merge_neighbours_and_keep_distinct_lines():
+    from cosim.analysis.plots import analysis_f_max, line_labels
+
+    lines = [{"freq_hz": f, "amplitude": a} for f, a in ((23.7, 1e-2), (23.2, 5e-3), (24.2, 4e-3), (47.4, 3e-3))]
+    labels = line_labels(lines)
+    assert [text for _, _, text in labels] == ["23.2/23.7/24.2 Hz", "47.4 Hz"]
+    assert labels[0][:2] == (23.7, 1e-2)  # placed at the strongest of the group
+    # the figures stop at the analysis range: the mask's top edge, not the Nyquist frequency
+    assert analysis_f_max(load_requirement(TABLE1), None, 10_000.0) == 500.0
+    assert analysis_f_max(None, [(0.0, 5.0), (5.0, 200.0)], 10_000.0) == 200.0

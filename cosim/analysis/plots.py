@@ -1,11 +1,14 @@
 """Figures of a micro-vibration analysis (matplotlib, PNG, Agg backend).
 
-Time history, flat-top amplitude spectrum with the requirement mask (paper Figs. 9, 13),
-PSD with cumulative RMS.  Log scales where engineers read them.
+Time history (the whole window as an envelope, and a zoom on a few periods of the strongest line),
+flat-top amplitude spectrum with the requirement mask (paper Figs. 9, 13), PSD with cumulative RMS.
+Log scales where engineers read them; the frequency axis stops at the analysis range (the
+requirement's highest band edge, else the highest analysis band); every axis has its unit.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -13,8 +16,13 @@ import numpy as np
 from cosim.analysis.records import CHANNEL_UNITS
 from cosim.analysis.requirements import MASK_AXES, Requirement
 
+ENVELOPE_BINS = 1500  # columns of the time-history envelope (about one per pixel at dpi 110)
+ZOOM_PERIODS = 5  # periods of the strongest line in the zoomed time history
+LABEL_MERGE = 0.03  # lines closer than 3 % in frequency share one label (decades: log10(1.03) = 0.013)
 
-def _plt():
+
+def pyplot():
+    """matplotlib.pyplot with the non-interactive Agg backend (figures are files, no screen)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,64 +31,165 @@ def _plt():
     return plt
 
 
+def analysis_f_max(requirement: Requirement | None, bands, fs: float) -> float:
+    """Upper end (Hz) of the figures' frequency axis: the scope of the analysis, not Nyquist."""
+    edges = [float(b["f_hi"]) for b in requirement.bands] if requirement is not None else []
+    edges += [float(hi) for _, hi in (bands or ())]
+    return min(max(edges), fs / 2) if edges else fs / 2
+
+
+def line_labels(lines: list[dict], n: int = 8) -> list[tuple[float, float, str]]:
+    """Labels for the ``n`` strongest lines: lines within 3 % of each other share one label
+    ("22.6/23.2/24.2 Hz") placed at the strongest, so that labels do not print over each other."""
+    groups: list[list[dict]] = []
+    for ln in sorted(lines, key=lambda d: -d["amplitude"])[:n]:
+        for g in groups:
+            if abs(ln["freq_hz"] / g[0]["freq_hz"] - 1.0) < LABEL_MERGE:
+                g.append(ln)
+                break
+        else:
+            groups.append([ln])
+    out = []
+    for g in groups:
+        freqs = "/".join(f"{d['freq_hz']:.3g}" for d in sorted(g, key=lambda d: d["freq_hz"]))
+        out.append((g[0]["freq_hz"], g[0]["amplitude"], f"{freqs} Hz"))
+    return out
+
+
+def _place_labels(ax, labels: list[tuple[float, float, str]]) -> None:
+    """Annotate lines; labels at nearly the same place (log axes) are stacked upward."""
+    placed: list[tuple[float, float]] = []
+    for f, a, text in labels:
+        lf, la = math.log10(f), math.log10(max(a, 1e-300))
+        dy = 3
+        for pf, pa in placed:
+            if abs(lf - pf) < 0.12 and abs(la - pa) < 0.35:
+                dy += 10
+        placed.append((lf, la))
+        ax.annotate(text, (f, a), fontsize=7, textcoords="offset points", xytext=(3, dy),
+                    arrowprops={"arrowstyle": "-", "lw": 0.4} if dy > 3 else None)
+
+
+def _envelope(time: np.ndarray, x: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, min, max) per column: a dense record drawn as its envelope instead of a solid block."""
+    n = len(x) // bins
+    if n < 2:
+        return time, x, x
+    m = n * bins
+    xs = x[:m].reshape(bins, n)
+    return time[:m].reshape(bins, n).mean(axis=1), xs.min(axis=1), xs.max(axis=1)
+
+
+def _time_figure(plt, name: str, unit: str, time: np.ndarray, x: np.ndarray, result: dict, title: str):
+    lines = result.get("lines", [])
+    f0 = lines[0]["freq_hz"] if lines else None
+    span = float(time[-1] - time[0]) if len(time) > 1 else 0.0
+    dense = f0 is not None and span * f0 > 4 * ZOOM_PERIODS and len(x) > 2 * ENVELOPE_BINS
+    if not dense:
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        ax.plot(time, x, lw=0.6)
+        axes = [ax]
+    else:
+        fig, axes = plt.subplots(2, 1, figsize=(8, 5.5))
+        t_e, lo, hi = _envelope(time, x, ENVELOPE_BINS)
+        axes[0].fill_between(t_e, lo, hi, lw=0.0, alpha=0.8, label="envelope (min/max)")
+        axes[0].set_title(f"{title} {name}: time history ({span:.3g} s)".strip())
+        zoom = time >= time[-1] - ZOOM_PERIODS / f0
+        axes[1].plot(time[zoom], x[zoom], lw=0.8)
+        axes[1].set_title(f"last {ZOOM_PERIODS} periods of the strongest line ({f0:.4g} Hz)", fontsize=9)
+    for ax in axes:
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(f"{name} [{unit}]")
+        ax.grid(True, alpha=0.3)
+    if not dense:
+        axes[0].set_title(f"{title} {name}: time history".strip())
+    if not np.any(x):
+        axes[0].text(0.5, 0.5, "identically zero: nothing in the model produces this channel",
+                     transform=axes[0].transAxes, ha="center", va="center")
+    fig.tight_layout()
+    return fig
+
+
 def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_dir: Path,
-                 requirement: Requirement | None = None, title: str = "") -> list[Path]:
-    plt = _plt()
+                 requirement: Requirement | None = None, title: str = "", f_max: float | None = None,
+                 bands=None) -> list[Path]:
+    """Write ``NAME_time.png``, ``NAME_spectrum.png`` and ``NAME_psd.png`` of one load channel.
+
+    Parameters
+    ----------
+    name : channel (``Tz``, ``Fx``, ...).
+    time, x : the analysed window (s; channel unit).
+    result : this channel's analysis (``analyze_channel``), with its ``_spectra``.
+    out_dir : folder of the PNGs.
+    requirement : mask drawn on the spectrum.
+    f_max : upper end of the frequency axes (Hz); default: the analysis range
+        (:func:`analysis_f_max` of the requirement and ``bands``).
+    """
+    plt = pyplot()
     unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
     f_a, a, f_p, p = result["_spectra"]
+    fs = 2.0 * float(f_a[-1])
+    f_max = f_max or analysis_f_max(requirement, bands, fs)
+    zero = not np.any(x)
     files = []
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(time, x, lw=0.6)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel(f"{name} [{unit}]")
-    ax.set_title(f"{title} {name}: time history".strip())
-    ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    path = out_dir / f"{name}_time.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    files.append(path)
 
-    fig, ax = plt.subplots(figsize=(8, 4))
-    sel = f_a > 0
-    ax.loglog(f_a[sel], np.maximum(a[sel], 1e-16), lw=0.7, label="flat-top amplitude")
+    fig = _time_figure(plt, name, unit, np.asarray(time), np.asarray(x), result, title)
+    files.append(_save(plt, fig, out_dir / f"{name}_time.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 4.4))
+    sel = (f_a > 0) & (f_a <= f_max)
+    if zero:
+        ax.text(0.5, 0.5, "identically zero: no spectrum", transform=ax.transAxes, ha="center", va="center")
+        ax.set_xscale("log")
+    else:
+        ax.loglog(f_a[sel], np.maximum(a[sel], 1e-16), lw=0.7, label="flat-top amplitude")
+        _place_labels(ax, line_labels([ln for ln in result.get("lines", []) if ln["freq_hz"] <= f_max]))
     axis = MASK_AXES.get(name.rsplit(".", 1)[-1])
     if requirement is not None and axis:
         first = True
         for b in requirement.bands:
-            if axis in b:
-                ax.hlines(b[axis], max(b["f_lo"], f_a[1]), b["f_hi"], colors="r", lw=1.5,
+            if axis in b and b["f_lo"] < f_max:
+                ax.hlines(b[axis], max(b["f_lo"], f_a[1]), min(b["f_hi"], f_max), colors="r", lw=1.5,
                           label=f"requirement ({requirement.quantity})" if first else None)
                 first = False
-    for ln in result.get("lines", [])[:8]:
-        ax.annotate(f"{ln['freq_hz']:.3g} Hz", (ln["freq_hz"], ln["amplitude"]), fontsize=7,
-                    textcoords="offset points", xytext=(3, 3))
+    ax.set_xlim(f_a[1], f_max)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel(f"{name} amplitude [{unit}]")
-    ax.set_title(f"{title} {name}: FFT line amplitudes (flat-top)".strip())
+    ax.set_title(f"{title} {name}: FFT line amplitudes (flat-top)".strip(), pad=22)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = out_dir / f"{name}_spectrum.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    files.append(path)
+    if ax.get_legend_handles_labels()[0]:
+        # above the axes, outside the data and the mask
+        ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False)
+    files.append(_save(plt, fig, out_dir / f"{name}_spectrum.png"))
 
     from cosim.analysis.spectra import cumulative_rms
 
-    fig, ax = plt.subplots(figsize=(8, 4))
-    sel = f_p > 0
-    ax.loglog(f_p[sel], np.maximum(p[sel], 1e-30), lw=0.7, label="PSD (Welch)")
+    fig, ax = plt.subplots(figsize=(8, 4.4))
+    sel = (f_p > 0) & (f_p <= f_max)
+    ax2 = ax.twinx()
+    if zero:
+        ax.text(0.5, 0.5, "identically zero: no PSD", transform=ax.transAxes, ha="center", va="center")
+        ax.set_xscale("log")
+    else:
+        ax.loglog(f_p[sel], np.maximum(p[sel], 1e-30), lw=0.7, label="PSD (Welch)")
+        ax2.semilogx(f_p[sel], cumulative_rms(f_p, p)[sel], "k--", lw=0.9, label="cumulative RMS")
+        ax2.set_ylim(bottom=0.0)  # an rms is never negative
+        h1, l1 = ax.get_legend_handles_labels()
+        h2, l2 = ax2.get_legend_handles_labels()
+        ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2,
+                  frameon=False)
+    ax.set_xlim(f_p[1], f_max)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel(f"PSD [{unit}$^2$/Hz]")
-    ax2 = ax.twinx()
-    ax2.semilogx(f_p[sel], cumulative_rms(f_p, p)[sel], "k--", lw=0.9, label="cumulative RMS")
     ax2.set_ylabel(f"cumulative RMS [{unit}]")
-    ax.set_title(f"{title} {name}: PSD and cumulative RMS".strip())
+    ax.set_title(f"{title} {name}: PSD and cumulative RMS".strip(), pad=22)
     ax.grid(True, which="both", alpha=0.3)
+    files.append(_save(plt, fig, out_dir / f"{name}_psd.png"))
+    return files
+
+
+def _save(plt, fig, path: Path) -> Path:
     fig.tight_layout()
-    path = out_dir / f"{name}_psd.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    files.append(path)
-    return files
+    return path

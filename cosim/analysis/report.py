@@ -71,7 +71,8 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
 
         sel = time >= time[0] + settle_time
         for ch, r in channel_results(res).items():
-            plot_channel(ch, time[sel], np.asarray(channels[ch])[sel], r, out_dir, requirement, title)
+            plot_channel(ch, time[sel], np.asarray(channels[ch])[sel], r, out_dir, requirement, title,
+                         bands=bands)
     clean = strip_spectra(res)
     if extra:
         clean = {**extra, "analysis": clean}

@@ -1326,11 +1326,11 @@ def _run_label(plan: DoePlan, params: dict, run_id: int) -> str:
 
 def write_figures(plan: DoePlan, out: Path, rows: list[dict], channels: list[str], sens: dict) -> list[Path]:
     """Overlay of the runs' spectra per band (paper Figs. 15-18), waterfall, band levels per factor."""
-    from cosim.analysis.plots import _plt
+    from cosim.analysis.plots import pyplot
     from cosim.analysis.records import CHANNEL_UNITS
     from cosim.analysis.report import analysis_settings
 
-    plt = _plt()
+    plt = pyplot()
     bands, requirement, _, _ = analysis_settings({k: v for k, v in plan.analysis.items() if k != "metric"}, Path("/"))
     metric = plan.analysis.get("metric", "peak")
     fig_dir = out / "figures"
