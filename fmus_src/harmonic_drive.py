@@ -73,6 +73,9 @@ class HarmonicDrive(SadaSlave):
         ("input_time_reference", 0.0, "1", "Time within the macro step at which the received WG motion "
          "applies, as a fraction of the step: 0 start (Jacobi), 1 end (Gauss-Seidel with the motor first); "
          "set by the master when the scenario does not (docs/physics/CONVENTIONS_FOR_UNITS.md rule 12)"),
+        ("initial_state", "rest", "", "Start: rest (zero deflection, output at rest) or steady (output "
+         "co-rotating at steady_speed g, flexspline deflected under the sliding friction and the load)"),
+        ("steady_speed", 0.0, "rad/s", "Wave-generator speed of the steady start (the motor's commanded speed)"),
     )
     INPUTS = (
         ("shaft_in_phi", 0.0, "rad", "Wave-generator angle from the motor"),
@@ -193,7 +196,91 @@ class HarmonicDrive(SadaSlave):
         self._zib = 0.0   # input bearing bristle (rad at the WG)
         self._zm = 0.0    # mesh bristle (rad at the WG)
         self.housing_tz = 0.0
-        self._publish(phi_wg, self.shaft_in_w)
+        self._steady_pending = False
+        w_pub = self.shaft_in_w
+        if self.initial_state == "steady":
+            # the load downstream is not known before the first step: 0 here, the held input then
+            w_pub = self.steady_speed
+            self._steady_set(phi_wg, w_pub, 0.0)
+            self._steady_pending = True
+        elif self.initial_state != "rest":
+            self.fail(f"initial_state {self.initial_state!r} is not valid; choose rest or steady")
+        self._publish(phi_wg, w_pub)
+
+    def _steady_set(self, phi_wg: float, w_in: float, tau_down: float) -> None:
+        """Steady state at WG angle ``phi_wg`` and speed ``w_in`` under the downstream load ``tau_down``.
+
+        Output co-rotating with the ideal output: w_o = w_in g(phi_wg), so d delta/dt = 0 and the
+        damper carries nothing.  Output bearing and input bristles in sliding, z = sgn(v) g(v)/sigma0
+        (the steady solution of the LuGre law at constant v): T_ob = F_o sgn(w_o) + b_o w_o (smooth
+        law: F_o tanh(w_o/v_s) + b_o w_o).  Output body J_o w_o' = 0: T_fs = T_ob + tau_down, and
+        the deflection solves T_s(delta_e) + T_h(delta_e) = T_fs, with the hysteresis element
+        loaded monotonically from 0 (dT_h/d delta = k_h (1 - T_h/T_hyst)):
+        T_h = T_hyst (1 - exp(-k_h |delta_e| / T_hyst)) sgn(delta_e); delta = delta_e + sgn b/2.
+        """
+        _, _, tk, gear = self._flex(phi_wg, w_in, 0.0, 0.0, 0.0)  # delta at phi_o = 0 is theta_k
+        w_o = w_in * gear
+        f_o = self.output_bearing_coulomb
+        t_ob = self.output_bearing_viscous * w_o
+        z_ob = 0.0
+        if f_o > 0.0 and w_o != 0.0:
+            if self.friction_model == 0:
+                z_ob = math.copysign(self.output_presliding, w_o)  # F_o / sigma0_o
+                t_ob += math.copysign(f_o, w_o)
+            else:
+                t_ob += f_o * math.tanh(w_o / self.smooth_velocity_output)
+        t_fs = t_ob + tau_down
+        a, t_h = self._steady_deflection(abs(t_fs))
+        delta = math.copysign(a + 0.5 * self.backlash, t_fs) if a > 0.0 else 0.0
+        self._phi = tk - delta
+        self._w = w_o
+        self._z = z_ob
+        self._th = math.copysign(t_h, t_fs)
+        if self._lugre_in and w_in != 0.0:
+            g = self.mesh_coulomb
+            if self._mesh_stribeck:
+                r = w_in / self.mesh_stribeck_velocity
+                g = g + self._mesh_dg * math.exp(-r * r)
+            self._zib = math.copysign(self.input_bearing_coulomb, w_in) / self._sig_ib if self._sig_ib > 0.0 else 0.0
+            self._zm = math.copysign(g, w_in) / self._sig_m if self._sig_m > 0.0 else 0.0
+
+    def _steady_deflection(self, t: float) -> tuple[float, float]:
+        """Contact deflection a = |delta_e| >= 0 and hysteresis torque T_h carrying the torque t >= 0."""
+        if t == 0.0:
+            return 0.0, 0.0
+        t_hyst = self.stiffness_hysteresis
+        pw = self.stiffness_model == 1
+        if not pw and t_hyst <= 0.0:
+            if not self.stiffness > 0.0:
+                self.fail("steady start: the flexspline has no stiffness to carry the steady torque")
+            return t / self.stiffness, 0.0  # linear spring: delta_e = T / K exactly
+        k1, k2, k3 = self.stiffness_k1, self.stiffness_k2, self.stiffness_k3
+        t1, t2 = self.torque_t1, self.torque_t2
+        k_small = k1 if pw else self.stiffness
+        d1 = t1 / k1 if pw else 0.0
+        d2 = d1 + (t2 - t1) / k2 if pw else 0.0
+
+        def carried(a: float) -> tuple[float, float]:
+            if pw:
+                ts = k1 * a if a <= d1 else (t1 + k2 * (a - d1) if a <= d2 else t2 + k3 * (a - d2))
+            else:
+                ts = self.stiffness * a
+            th = t_hyst * (1.0 - math.exp(-k_small * a / t_hyst)) if t_hyst > 0.0 and k_small > 0.0 else 0.0
+            return ts + th, th
+
+        k_min = min(k1, k2, k3) if pw else self.stiffness
+        if not k_min > 0.0:
+            self.fail("steady start: the flexspline has no stiffness to carry the steady torque")
+        lo, hi = 0.0, t / k_min  # carried(a) >= k_min a: the root is below t / k_min
+        for _ in range(200):  # bisection of the monotone law to the float resolution
+            mid = 0.5 * (lo + hi)
+            if mid <= lo or mid >= hi:
+                break
+            if carried(mid)[0] < t:
+                lo = mid
+            else:
+                hi = mid
+        return hi, carried(hi)[1]
 
     def advance(self, t, h):
         if not h > 0.0:
@@ -202,6 +289,9 @@ class HarmonicDrive(SadaSlave):
         # the received angle refers to t + r h; the WG angle at the step start is:
         phi_in = self.shaft_in_phi - self.input_time_reference * h * w_in
         tau = self.shaft_out_tau
+        if self._steady_pending:  # the steady state under the load and at the WG motion now received
+            self._steady_pending = False
+            self._steady_set(phi_in, w_in, tau)
         received = self.shaft_in_tau  # what the motor applies during this step (rule 8)
         w0 = self._w
         self._phi, w1, self._z, self._th = self._integrate(phi_in, w_in, tau, h, self._phi, w0, self._z, self._th)

@@ -60,6 +60,11 @@ class Sade(SadaSlave):
         ("dac_full_scale", 1.0, "A", "DAC range +-dac_full_scale (LSB = 2 full_scale / 2^bits)"),
         ("width", 1.0, "1", "Energised fraction of each full step in the full-step modes (0..1]"),
         ("initial_electrical_angle", 0.0, "rad", "Electrical angle theta at t = 0"),
+        ("initial_state", "rest", "", "Start: rest (outputs 0, PI integrators 0) or steady (the sample at the "
+         "start time processed in initialisation with the coil current on its reference and the PI "
+         "integrators at coil_resistance x reference)"),
+        ("coil_resistance", 30.0, "Ohm", "Coil resistance R of the steady start: PI integrator x = R i_ref, "
+         "the voltage that holds the reference current in the coil (L di/dt = 0)"),
     )
     INPUTS = (
         ("coil1_i", 0.0, "A", "Measured coil 1 current (from the motor)"),
@@ -158,6 +163,36 @@ class Sade(SadaSlave):
         self.coil2_i_ref = 0.0
         self.electrical_angle = 0.0
         self.microstep_count = 0.0
+        if self.initial_state == "steady":
+            self._steady_start()
+        elif self.initial_state != "rest":
+            self.fail(f"initial_state {self.initial_state!r} is not valid; choose rest or steady")
+
+    def setup_experiment(self, start_time, stop_time, tolerance):
+        self._t0 = float(start_time)  # the steady start processes the sample at the start time
+
+    def _steady_start(self) -> None:
+        """Process the sample at the start time t0 as the steady drive does (docs/physics/sade.md).
+
+        In the steady state the measured current is on its reference (e = 0) and the PI integrator
+        holds the voltage of the coil's DC equilibrium, x = R i_ref (L di/dt = 0; the back-EMF
+        Km w f(theta) of the turning rotor, below 1 % of R i_ref at the flight speeds, is left to the
+        integrator).  A first pass of ``advance`` over one sample period gives the reference i_ref,
+        the second pass, from x = R i_ref and i = i_ref, publishes v = x.  The sample is then done:
+        the first step starts with the next one.
+        """
+        t0 = getattr(self, "_t0", 0.0)
+        period = 1.0 / self._rate
+        self.advance(t0, period)  # pass 1: the reference of sample k0 (its integrator update is discarded)
+        r1, r2 = self.coil1_i_ref, self.coil2_i_ref
+        vs = self.supply_voltage
+        r = self.coil_resistance
+        self._k -= 1  # sample k0 again
+        self._x1 = min(max(r * r1, -vs), vs)
+        self._x2 = min(max(r * r2, -vs), vs)
+        self.coil1_i = r1  # measured = reference: e = 0, the integrator keeps x
+        self.coil2_i = r2
+        self.advance(t0, period)
 
     def advance(self, t, h):
         rate = self._rate

@@ -40,6 +40,9 @@ class SlipRing(SadaSlave):
         ("presliding", 1.0e-5, "rad", "LuGre presliding displacement: sigma0 = coulomb / presliding"),
         ("friction_model", 0, "", "Friction law: 0 LuGre (stick-slip), 1 smooth tanh (references)"),
         ("smooth_velocity", 1.0e-4, "rad/s", "Velocity scale of the smooth law (friction_model = 1)"),
+        ("initial_state", "rest", "", "Start: rest (bristle relaxed, friction at the start speed) or steady "
+         "(brushes sliding at steady_speed: the upstream unit is charged the sliding friction from t0)"),
+        ("steady_speed", 0.0, "rad/s", "Shaft speed of the steady start"),
     )
     INPUTS = (
         ("shaft_in_phi", 0.0, "rad", "Harmonic Drive output angle"),
@@ -105,7 +108,15 @@ class SlipRing(SadaSlave):
             # start in the stationary distribution: no start-up transient of the rms
             self._rng, g = SplitMix64.gauss(self._rng)
             self._noise = self.noise_rms * g
-        self.friction_torque = self._friction(self.shaft_in_w)
+        w0 = self.shaft_in_w
+        if self.initial_state == "steady":
+            # sliding bristle z = sgn(w) Fc / sigma0 (steady solution of the LuGre law): F = Fc sgn(w) + b w
+            w0 = self.steady_speed
+            if self._sigma0 > 0.0 and w0 != 0.0:
+                self._z = math.copysign(self.presliding, w0)
+        elif self.initial_state != "rest":
+            self.fail(f"initial_state {self.initial_state!r} is not valid; choose rest or steady")
+        self.friction_torque = self._friction(w0)
         self.housing_tz = 0.0
 
     def _friction(self, w: float) -> float:

@@ -56,6 +56,9 @@ class SolarArray(SadaSlave):
         ("input_time_reference", 0.0, "1", "Time within the macro step at which the received root motion "
          "applies, as a fraction of the step: 0 start (Jacobi), 1 end (Gauss-Seidel with the upstream unit "
          "first); set by the master when the scenario does not"),
+        ("initial_state", "rest", "", "Start: rest or steady (modal body co-rotating with the root at "
+         "steady_speed, placed on the root angle received at the first step)"),
+        ("steady_speed", 0.0, "rad/s", "Root speed of the steady start (the commanded output speed)"),
     )
     INPUTS = (
         ("shaft_in_phi", 0.0, "rad", "Root (output flange) angle"),
@@ -100,8 +103,17 @@ class SolarArray(SadaSlave):
                       else 0.0)
         self._mr = self.mass * self.cog_radial_offset
         self._phi = self.shaft_in_phi + self.initial_modal_deflection
-        self._w = self.shaft_in_w
-        self._tau = self._k * (self.shaft_in_phi - self._phi) + self._c * (self.shaft_in_w - self._w)
+        w_r = self.shaft_in_w
+        self._steady_pending = False
+        if self.initial_state == "steady":
+            # Co-rotating with the root: the spring carries k d0 (d0 = initial_modal_deflection), the
+            # damper nothing; the root angle is known at the first step (the upstream chain places it).
+            w_r = self.steady_speed
+            self._steady_pending = True
+        elif self.initial_state != "rest":
+            self.fail(f"initial_state {self.initial_state!r} is not valid; choose rest or steady")
+        self._w = w_r  # the modal body starts at the root speed
+        self._tau = self._k * (self.shaft_in_phi - self._phi) + self._c * (w_r - self._w)
         self.housing_fz = 0.0  # no axial acceleration
         self.housing_tz = 0.0  # the z moment goes through the shaft
         self._publish(self._tau, self._phi, self._w)
@@ -123,6 +135,12 @@ class SolarArray(SadaSlave):
         if h != self._h:
             self._h = h
             self._inv_d = 1.0 / (1.0 + 0.5 * self._c * h * self._inv_j)
+        if self._steady_pending:
+            # modal body on the root angle at the step start (conventions rule 12) plus d0, at the root speed
+            self._steady_pending = False
+            w_r = self.shaft_in_w
+            self._phi = self.shaft_in_phi - self.input_time_reference * h * w_r + self.initial_modal_deflection
+            self._w = w_r
         tau = self._tau
         w0 = self._w
         w1 = w0 + tau * h * self._inv_j

@@ -20,6 +20,7 @@ from math import cos, sin, tanh
 from sada_physics import SadaSlave, substeps
 
 HALF_PI = 0.5 * math.pi
+TWO_PI = 2.0 * math.pi
 
 
 class StepperMotor(SadaSlave):
@@ -50,6 +51,10 @@ class StepperMotor(SadaSlave):
         ("friction_model", 0, "", "Hysteresis drag law: 0 Dahl (stick-slip), 1 smooth tanh (references)"),
         ("smooth_velocity", 1.0e-3, "rad/s", "Velocity scale of the smooth law (friction_model = 1)"),
         ("initial_angle", 0.0, "rad", "Rotor angle at start"),
+        ("initial_state", "rest", "", "Start: rest (w = i = 0) or steady (rotor at steady_speed, currents and "
+         "load angle set from the first step's coil voltages and load torque)"),
+        ("steady_speed", 0.0, "rad/s", "Rotor speed of the steady start: the commanded speed "
+         "(pi/2) step_rate direction / rotor_teeth"),
     )
     INPUTS = (
         ("coil1_v", 0.0, "V", "Coil 1 terminal voltage from the SADE"),
@@ -102,14 +107,22 @@ class StepperMotor(SadaSlave):
         f1, f2, t_em = self._torque(phi, 0.0, 0.0)
         # State (phi, w, i1, i2, zh), zh the Dahl bristle deflection of the hysteresis drag (rad),
         # followed by f1, f2 and T_em at that state (advance() starts its first RK4 stage from them).
-        self._state = (phi, 0.0, 0.0, 0.0, 0.0, f1, f2, t_em)
+        w = 0.0
+        zh = 0.0
+        self._steady_pending = False
+        if self.initial_state == "steady":
+            w, zh = self._steady_speed_state()
+            self._steady_pending = True  # currents and load angle: at the first step (_steady_start)
+        elif self.initial_state != "rest":
+            self.fail(f"initial_state {self.initial_state!r} is not valid; choose rest or steady")
+        self._state = (phi, w, 0.0, 0.0, zh, f1, f2, t_em)
         self.shaft_out_phi = phi
-        self.shaft_out_w = 0.0
+        self.shaft_out_w = w
         self.coil1_i = 0.0
         self.coil2_i = 0.0
         self.housing_tz = 0.0
         self.electromagnetic_torque = t_em
-        self.angular_momentum = self.rotor_inertia * 0.0  # Jr w
+        self.angular_momentum = self.rotor_inertia * w  # Jr w
 
     def _constants(self) -> tuple:
         """Everything advance() needs that is fixed during a run, in one tuple (one load per step).
@@ -149,6 +162,75 @@ class StepperMotor(SadaSlave):
             tmh / (vs * j) * 4.0 if smooth_rate else 0.0,
         )
 
+    # --- steady start (docs/physics/stepper_motor.md, "Steady start") -------------------
+    def _steady_speed_state(self) -> tuple[float, float]:
+        """Rotor speed and hysteresis state of the steady start: ``(w, zh)``.
+
+        w = steady_speed; the Dahl bristle in sliding, z = (Tmh / sigma) sgn(w), i.e. T_h = Tmh sgn(w)
+        (the steady solution of z' = w - sigma |w| z / Tmh); 0 at w = 0 and for the smooth law.
+        """
+        w = self.steady_speed
+        if self.friction_model == 0 and self.hysteresis_torque > 0.0 and w != 0.0:
+            return w, math.copysign(self.hysteresis_torque / self.hysteresis_stiffness, w)
+        return w, 0.0
+
+    def _steady_electrical_state(self, v1: float, v2: float, tau: float) -> tuple:
+        """State of the steady start from the first step's held voltages and load torque.
+
+        Coil DC equilibrium (Eq. 2 with di/dt = 0): i_j = (v_j - e_j) / R, e_j = Km w f_j(Nr phi).
+        Rotor torque balance (Eq. 1 with w' = 0): T_em(phi, i1, i2) = tau + bm w + T_h(w).  Without
+        harmonics and detent T_em = Km |i_e| sin(theta_i - Nr phi), theta_i = atan2(i2e, i1e): the
+        rotor lags the current vector by the load angle asin(T / (Km |i_e|)) (the stable branch,
+        dT_em/dphi < 0).  Newton from that angle solves the full law (harmonics, detent); the
+        back-EMF depends on the angle, so current and angle are iterated (3 passes: e/(R i) is
+        below 1 % at the flight speeds).  Of the solutions 2 pi / Nr apart, the one nearest to
+        ``initial_angle`` is taken.
+        """
+        phi, w, _, _, zh, _, _, _ = self._state
+        nr = self.rotor_teeth
+        km = self._Km
+        r = self._R
+        if self.friction_model == 0:
+            t_h = self.hysteresis_stiffness * zh
+        else:
+            t_h = self.hysteresis_torque * math.tanh(w / self.smooth_velocity) if self.hysteresis_torque > 0.0 else 0.0
+        t_req = tau + self.viscous_damping * w + t_h
+        s = self.saturation_current
+        i1 = v1 / r
+        i2 = v2 / r
+        x_ref = nr * self.initial_angle
+        for _ in range(3):
+            i1e = s * math.tanh(i1 / s) if s > 0.0 else i1
+            i2e = s * math.tanh(i2 / s) if s > 0.0 else i2
+            amp = km * math.hypot(i1e, i2e)
+            if amp > 0.0:
+                ratio = max(-1.0, min(1.0, t_req / amp))
+                x = math.atan2(i2e, i1e) - math.asin(ratio)
+                x += TWO_PI * round((x_ref - x) / TWO_PI)
+                # Newton on g(x) = T_em(x / Nr) - t_req, central-difference slope
+                for _ in range(20):
+                    g = self._torque(x / nr, i1, i2)[2] - t_req
+                    dx = 1.0e-6
+                    slope = (self._torque((x + dx) / nr, i1, i2)[2]
+                             - self._torque((x - dx) / nr, i1, i2)[2]) / (2.0 * dx)
+                    if slope >= 0.0:
+                        break  # not on a stable branch: keep the fundamental's load angle
+                    step = g / slope
+                    x -= step
+                    if abs(step) < 1.0e-13:
+                        break
+            else:
+                x = x_ref
+            phi = x / nr
+            f1, f2, _ = self._torque(phi, 0.0, 0.0)
+            i1 = (v1 - km * w * f1) / r
+            i2 = (v2 - km * w * f2) / r
+        f1, f2, t_em = self._torque(phi, i1, i2)
+        self.shaft_out_phi = phi
+        self.coil1_i = i1
+        self.coil2_i = i2
+        return (phi, w, i1, i2, zh, f1, f2, t_em)
+
     def _torque(self, phi: float, i1: float, i2: float):
         """f1, f2 of the module docstring at x = Nr phi, and T_em (advance() inlines the same operations)."""
         x = self.rotor_teeth * phi
@@ -171,6 +253,9 @@ class StepperMotor(SadaSlave):
         v1 = self.coil1_v
         v2 = self.coil2_v
         tau = self.shaft_out_tau
+        if self._steady_pending:
+            self._steady_pending = False
+            self._state = self._steady_electrical_state(v1, v2, tau)
         a0, a1, a2, a3, a4, f1, f2, t_em = self._state
 
         # --- sub-step rule: fastest eigenvalue magnitude (1/s) at the step start ----------
