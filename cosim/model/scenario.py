@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cosim.errors import InputError
+from cosim.model.steady_start import INITIAL_STATES, apply_initial_state, derived_settle_time
 
 ALGORITHMS = ("jacobi", "gauss-seidel", "iterative", "ecco")
 EXTRAPOLATIONS = ("zoh", "linear")
@@ -34,7 +35,7 @@ EXPERIMENT_KEYS = {
     "extrapolation": str, "rates": dict, "tolerance": float, "max_iterations": int,
     "coupling_theta": float, "ecco_tolerance": float, "ecco_abs_tolerance": float, "ecco_min_step": float,
     "ecco_max_step": float,
-    "ecco_safety": float, "progress": bool, "description": str,
+    "ecco_safety": float, "progress": bool, "description": str, "initial_state": str,
 }
 UNIT_KEYS = {"fmu", "parameters", "parameter_set", "parameter_section", "description"}
 CONNECTION_KEYS = {"from", "to", "factor", "offset", "description"}
@@ -96,6 +97,7 @@ class Experiment:
     ecco_max_step: float = 1.0e-3
     ecco_safety: float = 0.9
     progress: bool = True
+    initial_state: str = "rest"  # "steady": units start in equilibrium at the commanded speed (steady_start.py)
 
 
 @dataclass
@@ -294,6 +296,9 @@ def check_experiment(exp: Experiment, path: Path, text: str = "", origin: str = 
         raise err(f"experiment.coupling_theta must be in [0, 1], got {exp.coupling_theta}", "coupling_theta")
     if not isinstance(exp.progress, bool):
         raise err(f"experiment.progress must be true or false, got {exp.progress!r}", "progress")
+    if exp.initial_state not in INITIAL_STATES:
+        raise err(f"experiment.initial_state {exp.initial_state!r} unknown; choose from "
+                  f"{', '.join(INITIAL_STATES)}", "initial_state")
     if exp.order is not None:
         seen = set()
         for u in exp.order:
@@ -517,6 +522,9 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
     sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, text)
     if overrides:
         apply_overrides(sc, overrides)
+    apply_initial_state(sc)
+    if "settle_time" not in analysis and (settle := derived_settle_time(sc)) is not None:
+        analysis["settle_time"] = settle
     return sc
 
 
@@ -564,6 +572,7 @@ def apply_overrides(sc: Scenario, overrides: dict[str, object]) -> None:
         if not isinstance(exp.rates, dict) or any(u not in sc.units for u in exp.rates):
             raise InputError(f"override experiment.rates: {exp.rates!r} must map unit names to integers")
         check_experiment(exp, sc.path, "", origin="after the overrides")
+    apply_initial_state(sc)
 
 
 def use_fmu_dir(sc: Scenario, fmu_dir: Path) -> None:

@@ -1,0 +1,97 @@
+"""``[experiment] initial_state = "steady"``: the unit parameters of a steady start, and a settle time.
+
+The units compute their own equilibrium (docs/physics/*.md, "Steady start"); what a unit cannot know
+from its own parameters is the commanded speed of the shaft it sits on.  This module turns the
+option into those parameters, along the bonds of the scenario (docs/architecture.md section 3):
+
+- the source of a ``coils`` bond (the SADE) commands ``f = step_rate * direction`` full steps/s;
+  it gets ``initial_state = "steady"`` and ``coil_resistance = R0 (1 + aR (T - Tref))`` of the motor
+  (the PI integrator's steady value is R i_ref);
+- the motor turns at ``w = (pi/2) f / rotor_teeth`` (paper Eq. 3: the electrical angle advances
+  pi/2 per full step, the rotor by 1/Nr of it): ``steady_speed = w``;
+- each unit downstream of a ``shaft`` bond receives the speed of the shaft that drives it as its
+  ``steady_speed``; a unit with a ``ratio`` parameter (the Harmonic Drive) divides it by the ratio
+  for its own downstream shaft.
+
+It runs after the scenario's overrides (load_scenario, apply_overrides), so a changed step rate,
+tooth count, ratio or motor temperature is always carried into the derived parameters.
+
+Settle time (``analysis.settle_time`` not given): three time constants ``tau = 1 / (zeta w)`` of the
+slowest mode the start excites, i.e. the response has decayed to exp(-3) = 5 % of its start.
+From rest every mode is excited; the slowest is the array's torsional mode on the series of its
+clamped-root spring and the flexspline, ``w = sqrt(k_eff / J)``, ``1/k_eff = 1/(J (2 pi f1)^2) + 1/K``,
+``zeta`` its modal damping ratio.  A steady start puts every spring in equilibrium, so only the
+fast hub mode (output body on the flexspline, ``tau = 2 J_o / c``) is left to settle.
+"""
+
+from __future__ import annotations
+
+import math
+
+from cosim.errors import InputError
+
+INITIAL_STATES = ("rest", "steady")
+SETTLE_TIME_CONSTANTS = 3.0  # settle = 3 tau: a start transient down to exp(-3) = 5 %
+
+
+def _need(sc, unit: str, name: str):
+    try:
+        return sc.units[unit].parameters[name]
+    except KeyError:
+        raise InputError(f"experiment.initial_state = \"steady\" needs units.{unit}.parameters.{name} "
+                         f"(the commanded speed of the chain is derived from it)", file=str(sc.path)) from None
+
+
+def apply_initial_state(sc) -> None:
+    """Write the steady-start parameters into ``sc.units[...].parameters`` (no-op for a rest start)."""
+    if getattr(sc.experiment, "initial_state", "rest") != "steady":
+        return
+    drives = [(c.src_unit, c.dst_unit) for c in sc.connections if c.src_var == "coil1_v" and c.dst_var == "coil1_v"]
+    if not drives:
+        raise InputError("experiment.initial_state = \"steady\" needs a coils bond from a SADE to a motor",
+                         file=str(sc.path))
+    shafts = {c.src_unit: c.dst_unit for c in sc.connections
+              if c.src_var == "shaft_out_w" and c.dst_var == "shaft_in_w"}
+    for sade, motor in drives:
+        f = float(_need(sc, sade, "step_rate")) * float(sc.units[sade].parameters.get("direction", 1))
+        m = sc.units[motor].parameters
+        w = 0.5 * math.pi * f / float(_need(sc, motor, "rotor_teeth"))
+        sp = sc.units[sade].parameters
+        sp["initial_state"] = "steady"
+        if "resistance" in m:
+            t_ref = float(m.get("reference_temperature", 20.0))  # the motor's defaults: 20 degC, copper
+            d_t = float(m.get("temperature", t_ref)) - t_ref
+            sp["coil_resistance"] = float(m["resistance"]) * (1.0 + float(m.get("resistance_tempco", 0.00393)) * d_t)
+        m["initial_state"] = "steady"
+        m["steady_speed"] = w
+        unit, seen = motor, {motor}
+        while unit in shafts and shafts[unit] not in seen:
+            if "ratio" in sc.units[unit].parameters and unit != motor:
+                w /= float(sc.units[unit].parameters["ratio"])
+            unit = shafts[unit]
+            seen.add(unit)
+            p = sc.units[unit].parameters
+            p["initial_state"] = "steady"
+            p["steady_speed"] = w
+
+
+def derived_settle_time(sc) -> float | None:
+    """Settle time (s) from the slowest mode the start excites (module docstring); None if unknown."""
+    steady = getattr(sc.experiment, "initial_state", "rest") == "steady"
+    taus = []
+    gear_k = [float(u.parameters["stiffness"]) for u in sc.units.values()
+              if "ratio" in u.parameters and "stiffness" in u.parameters]
+    for u in sc.units.values():
+        p = u.parameters
+        if {"inertia", "first_frequency", "damping_ratio"} <= p.keys() and not steady:
+            j, zeta = float(p["inertia"]), float(p["damping_ratio"])
+            k = j * (2.0 * math.pi * float(p["first_frequency"])) ** 2
+            k_eff = 1.0 / (1.0 / k + sum(1.0 / kg for kg in gear_k if kg > 0))
+            if zeta > 0 and j > 0:
+                taus.append(1.0 / (zeta * math.sqrt(k_eff / j)))
+        if {"ratio", "structural_damping", "output_inertia"} <= p.keys():
+            j_o = float(p["output_inertia"]) + float(p.get("load_inertia", 0.0))
+            c = float(p["structural_damping"]) + float(p.get("output_bearing_viscous", 0.0))
+            if c > 0:
+                taus.append(2.0 * j_o / c)
+    return SETTLE_TIME_CONSTANTS * max(taus) if taus else None
