@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from cosim.analysis.records import LOAD_CHANNELS
 from cosim.analysis.requirements import load_requirement
+from cosim.analysis.ringing import ringing
 from cosim.analysis.spectra import (
     DEFAULT_BANDS,
     analyze,
@@ -73,6 +75,12 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
         for ch, r in channel_results(res).items():
             plot_channel(ch, time[sel], np.asarray(channels[ch])[sel], r, out_dir, requirement, title)
     clean = strip_spectra(res)
+    # stationarity of the analysed window (cosim.analysis.ringing): in report.json and on the console
+    rings = ringing(time, channels, bands, res["meta"]["settle_time_s"])
+    clean["meta"]["ringing"] = rings
+    clean["meta"]["warnings"] = [r["message"] for r in rings]
+    for r in rings:
+        print(f"warning: {r['message']}", file=sys.stderr)
     if extra:
         clean = {**extra, "analysis": clean}
     (out_dir / name).write_text(json.dumps(clean, indent=2, default=_json_default))

@@ -1,0 +1,86 @@
+"""Is the analysed window stationary?  Line amplitudes of its two halves (issue 16, steady state).
+
+A start transient that has not died out (the solar-array mode rings with a time constant of about
+30 s) shows as a line whose amplitude changes from the first half of the analysed window to the
+second; a stationary line (forced by the drive) keeps its amplitude.  For each channel and band the
+strongest flat-top line of each half is compared:
+
+    change = (a_2 - a_1) / max(a_1, a_2)
+
+and a warning is given when ``|change| > RINGING_TOLERANCE``.  A free mode of time constant tau,
+read in halves whose centres are T/2 apart (T the window), changes by 1 - exp(-T / (2 tau)): the
+10 % tolerance flags tau < 4.7 T (tau < 43 s for a 9 s window).  The flat-top amplitude of a
+stationary sine is exact within 0.1 % wherever it falls between bins (cosim.analysis.spectra), so
+a stationary line stays well inside the tolerance.  Bands whose lines are below
+``RINGING_FLOOR`` of the channel's strongest line are not judged (their peak is leakage).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cosim.analysis.spectra import amplitude_spectrum
+
+RINGING_TOLERANCE = 0.10  # relative change of a band's strongest line between the two halves
+RINGING_FLOOR = 0.01  # bands weaker than this fraction of the channel's strongest line are skipped
+MIN_BINS = 4  # a band narrower than 4 bins of a half window (flat-top main lobe) is not judged
+
+
+def _band_peak(f: np.ndarray, a: np.ndarray, lo: float, hi: float) -> tuple[float, float] | None:
+    sel = (f >= lo) & (f < hi) & (f > 0)
+    if sel.sum() < MIN_BINS:
+        return None
+    i = int(np.argmax(np.where(sel, a, -1.0)))
+    return float(f[i]), float(a[i])
+
+
+def ringing(time: np.ndarray, channels: dict[str, np.ndarray], bands, settle_time: float = 0.0,
+            tolerance: float = RINGING_TOLERANCE) -> list[dict]:
+    """Bands whose strongest line changes by more than ``tolerance`` between the window's halves.
+
+    Parameters
+    ----------
+    time : uniform sample times (s).
+    channels : channel name -> samples (N or N.m).
+    bands : ``[(f_lo, f_hi), ...]`` in Hz.
+    settle_time : s from the first sample left out, as in the analysis.
+
+    Returns
+    -------
+    One dict per flagged band: ``channel, f_lo, f_hi, first: (f Hz, amplitude), second: (f, amplitude),
+    change`` (relative, signed: negative when the line decays), ``window_s`` and ``message``.
+    """
+    time = np.asarray(time, dtype=float)
+    sel = time >= time[0] + settle_time
+    t = time[sel]
+    if len(t) < 32:
+        return []
+    fs = 1.0 / float(np.median(np.diff(t)))
+    half = len(t) // 2
+    out = []
+    for name, x in channels.items():
+        x = np.asarray(x, dtype=float)[sel]
+        f1, a1 = amplitude_spectrum(x[:half], fs)
+        f2, a2 = amplitude_spectrum(x[half:2 * half], fs)
+        top = max(float(a1[1:].max(initial=0.0)), float(a2[1:].max(initial=0.0)))
+        if top <= 0.0:
+            continue
+        for lo, hi in bands:
+            p1, p2 = _band_peak(f1, a1, lo, hi), _band_peak(f2, a2, lo, hi)
+            if p1 is None or p2 is None:
+                continue
+            big = max(p1[1], p2[1])
+            if big < RINGING_FLOOR * top:
+                continue
+            change = (p2[1] - p1[1]) / big
+            if abs(change) > tolerance:
+                out.append({
+                    "channel": name, "f_lo": float(lo), "f_hi": float(hi), "first": p1, "second": p2,
+                    "change": change, "window_s": float(t[-1] - t[0]),
+                    "message": (f"{name} [{lo:g}, {hi:g}] Hz: the strongest line is {p1[1]:.3g} at {p1[0]:.3g} Hz "
+                                f"in the first half of the analysed window and {p2[1]:.3g} at {p2[0]:.3g} Hz in "
+                                f"the second ({100 * change:+.0f} %, tolerance {100 * tolerance:.0f} %): the "
+                                f"window still rings; start in equilibrium (experiment.initial_state = "
+                                f"\"steady\") or analyse later (analysis.settle_time)"),
+                })
+    return out
