@@ -63,12 +63,16 @@ class Sade(SadaSlave):
         ("initial_state", "rest", "", "Start: rest (outputs 0, PI integrators 0) or steady (the sample at the "
          "start time processed in initialisation with the coil current on its reference and the PI "
          "integrators at coil_resistance x reference)"),
+        ("motion_command", "parameter", "", "Source of the commanded rate: parameter (step_rate, direction, "
+         "fixed) or input (step_rate_command, direction_command; the electrical angle integrates them)"),
         ("coil_resistance", 30.0, "Ohm", "Coil resistance R of the steady start: PI integrator x = R i_ref, "
          "the voltage that holds the reference current in the coil (L di/dt = 0)"),
     )
     INPUTS = (
         ("coil1_i", 0.0, "A", "Measured coil 1 current (from the motor)"),
         ("coil2_i", 0.0, "A", "Measured coil 2 current (from the motor)"),
+        ("step_rate_command", 0.0, "1/s", "Commanded full steps per second (motion_command = input)"),
+        ("direction_command", 1.0, "1", "Commanded direction (motion_command = input): >= 0 forward, < 0 reverse"),
     )
     OUTPUTS = (
         ("coil1_v", "V", "Coil 1 voltage command, held until the next controller sample", ()),
@@ -147,6 +151,9 @@ class Sade(SadaSlave):
         self._s0 = self.initial_electrical_angle / HALF_PI  # full steps
         self._srd = self.step_rate * self.direction  # full steps per second, signed
         self._fwd = self.direction > 0
+        if self.motion_command not in ("parameter", "input"):
+            self.fail(f"motion_command {self.motion_command!r} is not valid; choose parameter or input")
+        self._cmd = self.motion_command == "input"
         # Everything else advance() needs, in one tuple (one load per step).
         self._consts = (
             mode_id == 2, mu, 4 * mu, tuple(command(c, s) for c, s in phases), command(0.0, 0.0),
@@ -183,6 +190,8 @@ class Sade(SadaSlave):
         """
         t0 = getattr(self, "_t0", 0.0)
         period = 1.0 / self._rate
+        cmd = self._cmd
+        self._cmd = False  # the start sample is at the step_rate the loader derived the chain's speeds from
         self.advance(t0, period)  # pass 1: the reference of sample k0 (its integrator update is discarded)
         r1, r2 = self.coil1_i_ref, self.coil2_i_ref
         vs = self.supply_voltage
@@ -193,6 +202,22 @@ class Sade(SadaSlave):
         self.coil1_i = r1  # measured = reference: e = 0, the integrator keeps x
         self.coil2_i = r2
         self.advance(t0, period)
+        self._cmd = cmd
+
+    def _command(self, t_k: float) -> None:
+        """Take the held commanded rate from the first sample t_k of this step (motion_command = input).
+
+        The position in full steps is s(t) = s0 + srd t on each interval of constant command; a new
+        rate srd' keeps it continuous at t_k: s0' = s0 + (srd - srd') t_k.  So s(t_k) = s(t_j) + srd
+        (t_k - t_j): the electrical angle (pi/2) s integrates the command, zero-order held from the
+        first sample of the step in which it is received.
+        """
+        fwd = self.direction_command >= 0.0
+        srd = self.step_rate_command if fwd else -self.step_rate_command
+        if srd != self._srd:
+            self._s0 += (self._srd - srd) * t_k
+            self._srd = srd
+        self._fwd = fwd
 
     def advance(self, t, h):
         rate = self._rate
@@ -207,6 +232,8 @@ class Sade(SadaSlave):
         if k >= end:
             return  # no sample in this step: outputs hold (zero-order hold)
         voltage_mode, mu, n4, commands, gated_off, gate, width, vs, nvs, kp, kiT, dtheta = self._consts
+        if self._cmd:
+            self._command(k / rate)
         s0 = self._s0
         srd = self._srd
         i1 = self.coil1_i
