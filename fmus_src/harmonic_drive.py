@@ -289,9 +289,11 @@ class HarmonicDrive(SadaSlave):
         # the received angle refers to t + r h; the WG angle at the step start is:
         phi_in = self.shaft_in_phi - self.input_time_reference * h * w_in
         tau = self.shaft_out_tau
-        if self._steady_pending:  # the steady state under the load and at the WG motion now received
+        if self._steady_pending:  # the steady state under the load and at the WG angle now received
             self._steady_pending = False
+            w_pub = self._w  # the speed published at initialisation: the momentum booked from t0
             self._steady_set(phi_in, w_in, tau)
+            self._w = w_pub
         received = self.shaft_in_tau  # what the motor applies during this step (rule 8)
         w0 = self._w
         self._phi, w1, self._z, self._th = self._integrate(phi_in, w_in, tau, h, self._phi, w0, self._z, self._th)

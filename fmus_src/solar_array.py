@@ -136,11 +136,11 @@ class SolarArray(SadaSlave):
             self._h = h
             self._inv_d = 1.0 / (1.0 + 0.5 * self._c * h * self._inv_j)
         if self._steady_pending:
-            # modal body on the root angle at the step start (conventions rule 12) plus d0, at the root speed
+            # modal body on the root angle at the step start (conventions rule 12) plus d0; its speed
+            # stays the one published at initialisation (the momentum booked from t0)
             self._steady_pending = False
-            w_r = self.shaft_in_w
-            self._phi = self.shaft_in_phi - self.input_time_reference * h * w_r + self.initial_modal_deflection
-            self._w = w_r
+            self._phi = (self.shaft_in_phi - self.input_time_reference * h * self.shaft_in_w
+                         + self.initial_modal_deflection)
         tau = self._tau
         w0 = self._w
         w1 = w0 + tau * h * self._inv_j
