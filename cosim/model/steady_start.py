@@ -13,7 +13,8 @@ option into those parameters, along the bonds of the scenario (docs/architecture
   ``steady_speed``; a unit with a ``ratio`` parameter (the Harmonic Drive) divides it by the ratio
   for its own downstream shaft.
 
-It runs after the scenario's overrides (load_scenario, apply_overrides), so a changed step rate,
+A parameter is set only on a unit whose FMU declares it: a foreign unit in the chain keeps its own
+start.  It runs after the scenario's overrides (load_scenario, apply_overrides), so a changed step rate,
 tooth count, ratio or motor temperature is always carried into the derived parameters.
 
 Settle time (``analysis.settle_time`` not given): three time constants ``tau = 1 / (zeta w)`` of the
@@ -26,12 +27,34 @@ fast hub mode (output body on the flexspline, ``tau = 2 J_o / c``) is left to se
 
 from __future__ import annotations
 
+import functools
 import math
+from pathlib import Path
 
 from cosim.errors import InputError
 
 INITIAL_STATES = ("rest", "steady")
 SETTLE_TIME_CONSTANTS = 3.0  # settle = 3 tau: a start transient down to exp(-3) = 5 %
+
+
+@functools.lru_cache(maxsize=64)
+def _variables(fmu: Path, mtime: float) -> frozenset[str] | None:
+    """Names of the variables an FMU declares (None if it cannot be read: the run will say why)."""
+    try:
+        from fmpy import read_model_description
+
+        return frozenset(v.name for v in read_model_description(str(fmu)).modelVariables)
+    except Exception:
+        return None
+
+
+def _set(sc, unit: str, name: str, value) -> None:
+    """Set a derived parameter on a unit that declares it; a foreign unit without a steady start
+    (e.g. third_party/slip_ring_c) keeps its own start."""
+    fmu = Path(sc.units[unit].fmu)
+    names = _variables(fmu, fmu.stat().st_mtime) if fmu.is_file() else None
+    if names is None or name in names:
+        sc.units[unit].parameters[name] = value
 
 
 def _need(sc, unit: str, name: str):
@@ -56,23 +79,22 @@ def apply_initial_state(sc) -> None:
         f = float(_need(sc, sade, "step_rate")) * float(sc.units[sade].parameters.get("direction", 1))
         m = sc.units[motor].parameters
         w = 0.5 * math.pi * f / float(_need(sc, motor, "rotor_teeth"))
-        sp = sc.units[sade].parameters
-        sp["initial_state"] = "steady"
+        _set(sc, sade, "initial_state", "steady")
         if "resistance" in m:
             t_ref = float(m.get("reference_temperature", 20.0))  # the motor's defaults: 20 degC, copper
             d_t = float(m.get("temperature", t_ref)) - t_ref
-            sp["coil_resistance"] = float(m["resistance"]) * (1.0 + float(m.get("resistance_tempco", 0.00393)) * d_t)
-        m["initial_state"] = "steady"
-        m["steady_speed"] = w
+            _set(sc, sade, "coil_resistance",
+                 float(m["resistance"]) * (1.0 + float(m.get("resistance_tempco", 0.00393)) * d_t))
+        _set(sc, motor, "initial_state", "steady")
+        _set(sc, motor, "steady_speed", w)
         unit, seen = motor, {motor}
         while unit in shafts and shafts[unit] not in seen:
             if "ratio" in sc.units[unit].parameters and unit != motor:
                 w /= float(sc.units[unit].parameters["ratio"])
             unit = shafts[unit]
             seen.add(unit)
-            p = sc.units[unit].parameters
-            p["initial_state"] = "steady"
-            p["steady_speed"] = w
+            _set(sc, unit, "initial_state", "steady")
+            _set(sc, unit, "steady_speed", w)
 
 
 def derived_settle_time(sc) -> float | None:
