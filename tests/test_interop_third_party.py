@@ -61,7 +61,8 @@ FLIGHT_PAIRS = [("loads.Tz", "loads.Tz"), ("loads.Fy", "loads.Fy"), ("loads.Tx",
     ("septa24_flight_microstep.toml", "flight_microstep_c_slip_ring.toml", FLIGHT_PAIRS),
 ])
 def test_c_slip_ring_reproduces_the_python_unit(all_fmus, tp_dir, ours, theirs, pairs):
-    ov = {"experiment.stop": STOP}
+    # both from rest: the C slip ring has no steady start (the flight scenario's default)
+    ov = {"experiment.stop": STOP, "experiment.initial_state": "rest"}
     a = run_scenario(load_with_fmus(ours, all_fmus, ov), record=[p for p, _ in pairs], progress=False)
     sc = third_party_scenario(theirs, all_fmus, tp_dir, ov)
     assert Unit("x", sc.units["slip_ring"].fmu).md.modelName == "BrushSlipRing"
