@@ -55,17 +55,23 @@ def test_settle_time_from_the_slowest_excited_mode(tmp_path):
     """No settle_time: 3 time constants of the slowest mode the start excites (steady_start.py).
 
     From rest the array mode on the series of its root spring k = J (2 pi 1.5 Hz)^2 and the
-    flexspline K = 1.4e4 N.m/rad: w = sqrt(k_eff / J) = 6.70 rad/s (1.07 Hz), tau = 1/(zeta w) =
-    29.9 s.  Steady: the hub mode, tau = 2 J_o / (c + b_o) = 2 x 2.002 / 5.2 = 0.770 s."""
+    flexspline K = 1.4e4 N.m/rad, damped by the array damper c = 2 zeta J 2 pi f1 on the share
+    K/(k+K) of the modal displacement and the flexspline's c_s = 5 + 0.2 N.m.s/rad on the share
+    k/(k+K): tau = 2 J / (c (K/(k+K))^2 + c_s (k/(k+K))^2) = 60.6 s (the [0:5] Hz line of a run from
+    rest decays by -6 % from [2, 6] s to [6, 10] s: tau = 65 s).  Steady: the hub mode,
+    tau = 2 J_o / c_s = 2 x 2.002 / 5.2 = 0.770 s."""
     text = FLIGHT.read_text().replace("settle_time = 1.0", "")
     path = tmp_path / FLIGHT.name
     for rel in ("params/", "requirements/"):  # the copy's relative paths point back to scenarios/
         text = text.replace(f'"{rel}', f'"{ROOT}/scenarios/{rel}')
     path.write_text(text.replace('"../build/', f'"{ROOT}/build/'))
-    k = 150.0 * (2 * math.pi * 1.5) ** 2
-    k_eff = 1.0 / (1.0 / k + 1.0 / 1.4e4)
+    wn = 2 * math.pi * 1.5
+    k, c, big_k, c_s = 150.0 * wn**2, 2 * 0.005 * 150.0 * wn, 1.4e4, 5.2
+    share = big_k / (k + big_k)
     rest = load_scenario(path, {"experiment.initial_state": "rest"})
-    assert rest.analysis["settle_time"] == pytest.approx(3.0 / (0.005 * math.sqrt(k_eff / 150.0)), rel=1e-12)
+    tau = 2 * 150.0 / (c * share**2 + c_s * (1 - share) ** 2)
+    assert tau == pytest.approx(60.6, abs=0.05)
+    assert rest.analysis["settle_time"] == pytest.approx(3.0 * tau, rel=1e-12)
     steady = load_scenario(path)
     assert steady.analysis["settle_time"] == pytest.approx(3.0 * 2.0 * 2.002 / 5.2, rel=1e-12)
 
@@ -82,7 +88,10 @@ def test_ringing_warning_on_a_decaying_line_only():
     assert len(r) == 1 and r[0]["f_lo"] == 0.0
     # halves of the 9 s window: centres 4.5 s apart, exp(-4.5/30) - 1 = -13.9 % (flat-top: 0.1 %)
     assert r[0]["change"] == pytest.approx(math.exp(-4.5 / 30.0) - 1.0, abs=0.01)
-    assert "still rings" in r[0]["message"]
+    assert "not stationary" in r[0]["message"]
+    # a stationary neighbour 0.3 Hz away (unresolved by 4.5 s halves) beats: not judged, no warning
+    beat = stationary + 0.01 * np.sin(2 * math.pi * 3.1 * t)
+    assert ringing(t, {"Tz": beat}, bands, settle_time=1.0) == []
 
 
 @pytest.fixture(scope="module")

@@ -17,12 +17,16 @@ A parameter is set only on a unit whose FMU declares it: a foreign unit in the c
 start.  It runs after the scenario's overrides (load_scenario, apply_overrides), so a changed step rate,
 tooth count, ratio or motor temperature is always carried into the derived parameters.
 
-Settle time (``analysis.settle_time`` not given): three time constants ``tau = 1 / (zeta w)`` of the
-slowest mode the start excites, i.e. the response has decayed to exp(-3) = 5 % of its start.
-From rest every mode is excited; the slowest is the array's torsional mode on the series of its
-clamped-root spring and the flexspline, ``w = sqrt(k_eff / J)``, ``1/k_eff = 1/(J (2 pi f1)^2) + 1/K``,
-``zeta`` its modal damping ratio.  A steady start puts every spring in equilibrium, so only the
-fast hub mode (output body on the flexspline, ``tau = 2 J_o / c``) is left to settle.
+Settle time (``analysis.settle_time`` not given): three time constants of the slowest mode the
+start excites, i.e. the response has decayed to exp(-3) = 5 % of its start.  From rest every mode is
+excited; the slowest is the array's torsional mode on the series of its clamped-root spring
+``k = J (2 pi f1)^2`` and the flexspline ``K`` (the motor's magnetic spring, N^2 Nr Km I, is 20
+times stiffer and is left out), ``w = sqrt(k_eff / J)``, ``1/k_eff = 1/k + 1/K``.  In that mode the
+array damper ``c = 2 zeta J 2 pi f1`` sees the share ``K/(k + K)`` of the modal displacement and the
+flexspline damper ``c_s`` (with the output bearing's viscous term) the share ``k/(k + K)``, so
+``tau = 2 J / (c (K/(k+K))^2 + c_s (k/(k+K))^2)`` (61 s for the flight chain; measured from the
+decay of the [0:5] Hz line from rest: 65 s).  A steady start puts every spring in equilibrium, so
+only the fast hub mode (output body on the flexspline, ``tau = 2 J_o / c_s``) is left to settle.
 """
 
 from __future__ import annotations
@@ -101,16 +105,20 @@ def derived_settle_time(sc) -> float | None:
     """Settle time (s) from the slowest mode the start excites (module docstring); None if unknown."""
     steady = getattr(sc.experiment, "initial_state", "rest") == "steady"
     taus = []
-    gear_k = [float(u.parameters["stiffness"]) for u in sc.units.values()
-              if "ratio" in u.parameters and "stiffness" in u.parameters]
+    gears = [(float(u.parameters["stiffness"]), float(u.parameters["structural_damping"])
+              + float(u.parameters.get("output_bearing_viscous", 0.0)))
+             for u in sc.units.values() if {"ratio", "stiffness", "structural_damping"} <= u.parameters.keys()]
     for u in sc.units.values():
         p = u.parameters
         if {"inertia", "first_frequency", "damping_ratio"} <= p.keys() and not steady:
             j, zeta = float(p["inertia"]), float(p["damping_ratio"])
-            k = j * (2.0 * math.pi * float(p["first_frequency"])) ** 2
-            k_eff = 1.0 / (1.0 / k + sum(1.0 / kg for kg in gear_k if kg > 0))
-            if zeta > 0 and j > 0:
-                taus.append(1.0 / (zeta * math.sqrt(k_eff / j)))
+            wn = 2.0 * math.pi * float(p["first_frequency"])
+            k, c = j * wn * wn, 2.0 * zeta * j * wn
+            big_k, c_s = gears[0] if gears else (math.inf, 0.0)
+            share = 1.0 if math.isinf(big_k) else big_k / (k + big_k)  # array spring's share
+            c_mode = c * share**2 + c_s * (1.0 - share) ** 2
+            if c_mode > 0 and j > 0:
+                taus.append(2.0 * j / c_mode)
         if {"ratio", "structural_damping", "output_inertia"} <= p.keys():
             j_o = float(p["output_inertia"]) + float(p.get("load_inertia", 0.0))
             c = float(p["structural_damping"]) + float(p.get("output_bearing_viscous", 0.0))
