@@ -111,11 +111,11 @@ def test_output_at_commanded_speed_from_t0(steady_run):
     """Steady start: output and array at the commanded speed from t = 0.
 
     The steady state itself carries the drive's ripple (micro-step and 2.8 Hz detent lines): the
-    output speed swings by +-14.5 %, the array's by +-6 % (measured); the bounds are 20 % and 10 %.
+    output speed swings by +-14.3 %, the array's by +-5 % (measured); the bounds are 20 % and 10 %.
     A start from rest violates both (output from 0, array overshooting to twice the speed).  Over
     one electrical period, which holds whole periods of every drive line, the mean speeds must be
     the commanded speed: the floor quantiser leaves the rotor at most one of the period's 256
-    micro-steps behind (0.39 %); measured -0.13 % (output), -0.22 % (array), from rest -1.2 %,
+    micro-steps behind (0.39 %); measured -0.14 % (output), -0.23 % (array), from rest -1.2 %,
     -1.3 %; bound 0.5 %."""
     t, x = steady_run("steady", T_ELECTRICAL)
     w, wm = x["hd.shaft_out_w"] / W_CMD, x["solar_array.modal_speed"] / W_CMD
