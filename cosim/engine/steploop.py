@@ -1,13 +1,14 @@
-"""Native block loop for the single-rate, zero-order-hold Jacobi and Gauss-Seidel masters.
+"""Native block loop for the single-rate, zero-order-hold schedules (Jacobi, Gauss-Seidel).
 
-``steploop.c`` makes the same FMI 2.0 calls as :meth:`Master._step_single_rate` (Gauss-Seidel
-and Jacobi), in the same order with the same values, plus the NaN/Inf guard,
+``steploop.c`` runs an algorithm's :class:`~cosim.engine.algorithms.schedule.Schedule`: the same
+FMI 2.0 calls as :meth:`ScheduledAlgorithm.do_step` in Python, in the same order with the same
+values, plus the NaN/Inf guard,
 recording and bond capture, for a block of steps per ctypes call: the Python loop's own cost
 (~10 us per flight step: a numpy gather, a ctypes call and a status check per call) drops to
 about 1 us (benchmarks/).  Results are bit-identical to the Python loops (tests/test_steploop.py).
 
 The library is compiled with gcc on first use into a per-user cache keyed by the source's
-hash; without a compiler the master keeps its Python loops (``Master.step_loop`` says which
+hash; without a compiler the execution keeps its Python loop (``Execution.step_loop`` says which
 ran).  ``COSIM_STEP_LOOP=python`` forces the Python loops.
 """
 
@@ -25,7 +26,7 @@ import numpy as np
 
 SOURCE = Path(__file__).with_name("steploop.c")
 FAIL_NONE, FAIL_CALL, FAIL_NONFINITE = 0, 1, 2
-OP_SET, OP_STEP, OP_GET = 0, 1, 2
+OP_SET, OP_STEP, OP_GET = 0, 1, 2  # the operations of a schedule (steploop.c, composite_slave.py)
 _OP_NAMES = {OP_SET: "set", OP_STEP: "doStep", OP_GET: "get"}
 
 _i64 = ctypes.c_int64
