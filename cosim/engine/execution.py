@@ -168,7 +168,7 @@ class Execution:
             raise
 
     def input_time_references(self) -> dict[str, dict[str, float]]:
-        """Values of the timing convention parameter (docs/architecture.md section 3).
+        """Values of the timing convention parameter (docs/physics/CONVENTIONS_FOR_UNITS.md rule 12).
 
         A unit that declares a Real parameter ``input_time_reference`` is told when, within
         the step it takes, the inputs it receives apply (the algorithm's answer: 0 at the start,
