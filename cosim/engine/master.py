@@ -93,7 +93,7 @@ class _BondMonitor:
         self.down_flow = np.array([u_index[f"{b.down}.{b.down_flow}"] for b in bonds], dtype=np.intp)
         self.up_flow = np.array([y_index[f"{b.up}.{b.up_flow}"] for b in bonds], dtype=np.intp)
         self.down_eff = np.array([y_index[f"{b.down}.{b.down_effort}"] for b in bonds], dtype=np.intp)
-        pos = [y_index.get(f"{b.up}.{b.up_flow[:-2]}_phi") if b.kind == "mechanical" else None for b in bonds]
+        pos = [y_index.get(f"{b.up}.{b.position}") if b.position is not None else None for b in bonds]
         self.has_pos = np.array([p is not None for p in pos], dtype=bool)
         self.up_pos = np.array([p if p is not None else 0 for p in pos], dtype=np.intp)
         self.pos0 = np.zeros(n)
@@ -337,7 +337,7 @@ class Master:
                 continue
             if alg == "gauss-seidel":
                 srcs = [c.src_unit for c in self.system.connections if c.dst_unit == n
-                        and not c.dst_var.endswith("_tau")]
+                        and c.direction != "backward"]
                 r = 1.0 if srcs and all(pos[s] < pos[n] for s in srcs) and self.rates[n] == 1 else 0.0
             elif alg == "iterative":
                 r = float(self.exp.coupling_theta)

@@ -5,6 +5,8 @@ A scenario is::
     [experiment]            start, stop, step, algorithm, order, extrapolation, ...
     [units.NAME]            fmu = "path.fmu", parameter_set = "file.toml", parameter_section = "motor"
     [units.NAME.parameters] name = value, ...
+    [units.NAME.ports.PORT] angle, speed, torque | voltage, current = "variable" (port map, cosim.model.ports)
+    [[bonds]]               from = "unit", to = "unit", kind = "shaft" | "coils"
     [[connections]]         from = "unit.output", to = "unit.input", factor = 1.0, offset = 0.0
     [record]                variables = ["unit.var", ...], decimation = 1
     [analysis]              channels, bands, window, requirement
@@ -25,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cosim.errors import InputError
+from cosim.model.ports import Direction, Kind, Port, classify, expand_bond, parse_bond, parse_port_maps, unit_ports
 
 ALGORITHMS = ("jacobi", "gauss-seidel", "iterative", "ecco")
 EXTRAPOLATIONS = ("zoh", "linear")
@@ -36,7 +39,7 @@ EXPERIMENT_KEYS = {
     "ecco_max_step": float,
     "ecco_safety": float, "progress": bool, "description": str,
 }
-UNIT_KEYS = {"fmu", "parameters", "parameter_set", "parameter_section", "description"}
+UNIT_KEYS = {"fmu", "parameters", "parameter_set", "parameter_section", "ports", "description"}
 CONNECTION_KEYS = {"from", "to", "factor", "offset", "description"}
 RECORD_KEYS = {"variables", "decimation"}
 ANALYSIS_KEYS = {"bands", "requirement", "settle_time", "channels", "window", "description"}
@@ -44,17 +47,6 @@ MAX_STEPS = 10**10  # macro steps of one run (beyond: a typo in step or stop)
 MAX_FILE_BYTES = 16 * 1024 * 1024
 TOP_KEYS = {"experiment", "units", "connections", "bonds", "record", "analysis", "title", "description",
             "metadata"}
-BOND_KEYS = {"from", "to", "kind", "description"}
-# A [[bonds]] entry expands into the connections of docs/architecture.md section 3:
-# shaft: motion forward, torque backward; coils: voltage forward, current backward.
-BOND_PORTS = {
-    "shaft": (("shaft_out_phi", "shaft_in_phi", True), ("shaft_out_w", "shaft_in_w", True),
-              ("shaft_out_tau", "shaft_in_tau", False)),
-    "coils": (("coil1_v", "coil1_v", True), ("coil2_v", "coil2_v", True),
-              ("coil1_i", "coil1_i", False), ("coil2_i", "coil2_i", False)),
-}
-
-
 @dataclass
 class UnitSpec:
     name: str
@@ -65,6 +57,10 @@ class UnitSpec:
 
 @dataclass
 class Connection:
+    """``dst = factor * src + offset``, with its direction and kind (cosim.model.ports).
+
+    ``bond``: the name of the declared bond it belongs to (a ``[[bonds]]`` entry), else None."""
+
     src_unit: str
     src_var: str
     dst_unit: str
@@ -72,6 +68,9 @@ class Connection:
     factor: float = 1.0
     offset: float = 0.0
     line: int | None = None
+    direction: Direction = Direction.FORWARD
+    kind: Kind = Kind.SIGNAL
+    bond: str | None = None
 
     @property
     def label(self) -> str:
@@ -109,6 +108,7 @@ class Scenario:
     analysis: dict
     raw: dict
     text: str
+    ports: dict[str, dict[str, Port]] = field(default_factory=dict)  # unit -> port name -> Port
 
     def line_of(self, *keys: str) -> int | None:
         return find_line(self.text, *keys)
@@ -377,6 +377,7 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
     if not isinstance(units_raw, dict) or not units_raw:
         raise InputError("the scenario has no [units.NAME] table", file=str(path))
     units: dict[str, UnitSpec] = {}
+    ports: dict[str, dict[str, Port]] = {}
     for name, u in units_raw.items():
         line = find_line(text, "units", name)
         if not isinstance(u, dict):
@@ -407,6 +408,8 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
             _check_value(v, f"units.{name}.parameters.{k}", path, find_line(text, "units", name, "parameters", k))
         params.update(p)
         units[name] = UnitSpec(name, fmu, params, line)
+        declared = parse_port_maps(name, u["ports"], path, lambda *k: find_line(text, *k)) if "ports" in u else {}
+        ports[name] = unit_ports(name, declared)
 
     conns: list[Connection] = []
     conns_raw = raw.get("connections", [])
@@ -441,31 +444,11 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
         raise InputError("bonds must be an array of tables [[bonds]]", file=str(path),
                          line=find_line(text, "bonds"))
     bond_lines = [i + 1 for i, ln in enumerate(text.splitlines()) if re.match(r"^\s*\[\[\s*bonds\s*\]\]", ln)]
+    conns = [classify(c, ports) for c in conns]
     for i, b in enumerate(bonds_raw):
         line = bond_lines[i] if i < len(bond_lines) else find_line(text, "bonds")
-        if not isinstance(b, dict):
-            raise InputError("each bond must be a table", file=str(path), line=line)
-        for k in b:
-            if k not in BOND_KEYS:
-                raise InputError(f"unknown key {k!r} in a bond (allowed: {', '.join(sorted(BOND_KEYS))})",
-                                 file=str(path), line=line)
-        kind = b.get("kind", "shaft")
-        if not isinstance(kind, str) or kind not in BOND_PORTS:
-            raise InputError(f"bond kind {kind!r} unknown; choose from {', '.join(BOND_PORTS)}",
-                             file=str(path), line=line)
-        up, down = b.get("from"), b.get("to")
-        for key, unit in (("from", up), ("to", down)):
-            if not isinstance(unit, str):
-                raise InputError(f"a bond needs {key} = \"unit name\", got {unit!r}", file=str(path), line=line)
-            if unit not in units:
-                close = difflib.get_close_matches(str(unit), units, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise InputError(f"bond names unknown unit {unit!r}{hint}", file=str(path), line=line)
-        for up_var, down_var, forward in BOND_PORTS[kind]:
-            if forward:
-                conns.append(Connection(up, up_var, down, down_var, line=line))
-            else:
-                conns.append(Connection(down, down_var, up, up_var, line=line))
+        up, down, kind = parse_bond(b, line, units, path)
+        conns += expand_bond(up, down, kind, ports, line, path, Connection)
     seen: dict[tuple[str, str], Connection] = {}
     for c in conns:
         key = (c.dst_unit, c.dst_var)
@@ -514,7 +497,7 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
         if u not in units:
             raise InputError(f"experiment.rates names unknown unit {u!r}", file=str(path),
                              line=find_line(text, "experiment", "rates"))
-    sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, text)
+    sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, text, ports)
     if overrides:
         apply_overrides(sc, overrides)
     return sc

@@ -5,37 +5,25 @@ connections join an output to an input of the same type; units match, or the con
 declares a linear transformation (``factor``/``offset``); every input is connected or has
 a start value; parameters exist and are parameters.  From the model descriptions' output
 dependencies it finds direct feed-through, orders the feed-through graph, reports
-algebraic loops, derives a Gauss-Seidel order, and recognises the power bonds of docs/architecture.md
-section 3 (shaft motion forward / torque backward, coil voltage forward / current backward).
+algebraic loops, derives a Gauss-Seidel order from the connections' declared directions, and
+builds the power bonds of docs/architecture.md section 3 from the declared ports
+(:mod:`cosim.model.ports`): a bond whose port a unit lacks, or two units coupled through a port
+without a bond, is refused naming the unit and the missing port.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
-from dataclasses import dataclass
 from pathlib import Path
 
 from cosim.errors import InputError
 from cosim.fmi.unit import Unit
-from cosim.model.scenario import Connection, Scenario
+from cosim.model.ports import (CONVENTION, EFFORT, FLOW, Bond, Direction, Port, classify, find_bonds, lost_bond,
+                               unit_ports)
+from cosim.model.scenario import Scenario
 
-
-@dataclass(frozen=True)
-class Bond:
-    """A power bond between an upstream and a downstream unit.
-
-    ``effort`` (torque, current) flows back from downstream to upstream, ``flow`` (speed,
-    voltage) forward.  Mechanical: P = tau * w; electrical: P = v * i.
-    """
-
-    name: str
-    kind: str  # "mechanical" | "electrical"
-    up: str
-    down: str
-    up_flow: str     # upstream output (w or v)
-    down_flow: str   # downstream input (w or v)
-    down_effort: str  # downstream output (tau or i)
-    up_effort: str    # upstream input (tau or i)
+__all__ = ["Bond", "System", "scenario_dir"]
 
 
 class System:
@@ -55,8 +43,13 @@ class System:
             except InputError as exc:
                 raise InputError(f"units.{name}: {exc}", file=self.file,
                                  line=scenario.line_of("units", name, "fmu")) from None
-        self.connections = scenario.connections
+        # a scenario from SSP or one built in code may carry no port table: the naming convention
+        self.ports = {n: scenario.ports.get(n) or unit_ports(n, {}) for n in self.units}
+        # connections of declared bonds carry their direction; any other is classified by its ports
+        self.connections = [c if c.bond else classify(c, self.ports) for c in scenario.connections]
         self._check_parameters()
+        self._check_ports()
+        self._check_bond_ports()
         self._check_connections()
         self._check_inputs()
         self._check_record()
@@ -68,7 +61,7 @@ class System:
                              "unit without feed-through or use the iterative algorithm", file=self.file)
         self.topo_order = self._topological_order()
         self.order = self._order()
-        self.bonds = self._find_bonds()
+        self.bonds = self._bonds()
 
     # --- checks ------------------------------------------------------------------------
     def _var(self, unit: str, var: str, line: int | None):
@@ -219,10 +212,11 @@ class System:
                 raise InputError(f"experiment.order misses units {missing}", file=self.file,
                                  line=self.scenario.line_of("experiment", "order"))
             return list(exp.order)
-        # forward edges: connections that carry states (not torques/currents) downstream
+        # forward edges: connections that carry states (not torques/currents) downstream, by the
+        # direction each connection declares (cosim.model.ports.classify)
         fwd: dict[str, set[str]] = {n: set() for n in self.units}
         for c in self.connections:
-            if not _is_backward(c):
+            if c.direction != Direction.BACKWARD:
                 fwd[c.src_unit].add(c.dst_unit)
         order: list[str] = []
         indeg = {n: 0 for n in self.units}
@@ -242,24 +236,66 @@ class System:
         order += [n for n in names if n not in order]  # cycles of forward edges: declaration order
         return order
 
-    def _find_bonds(self) -> list[Bond]:
-        bonds: list[Bond] = []
-        by_dst = {(c.dst_unit, c.dst_var): c for c in self.connections}
+    # --- ports and bonds -----------------------------------------------------------------
+    def _check_ports(self) -> None:
+        """Every variable of a port map exists, with the causality a port end needs."""
+        for name, ports in self.ports.items():
+            for p in ports.values():
+                if not p.declared:
+                    continue
+                for role, pv in p.variables:
+                    if pv.name not in self.units[name].variables:
+                        close = difflib.get_close_matches(pv.name, self.units[name].variables, n=1)
+                        hint = f" (did you mean {close[0]!r}?)" if close else ""
+                        raise InputError(f"units.{name}.ports.{p.name}.{role}: unit {name!r} has no variable "
+                                         f"{pv.name!r}{hint}", file=self.file, line=p.line)
+                    v = self.units[name].variables[pv.name]
+                    if v.causality not in ("input", "output"):
+                        raise InputError(f"units.{name}.ports.{p.name}.{role}: {name}.{pv.name} is "
+                                         f"{_a(v.causality)} variable; a port joins inputs and outputs",
+                                         file=self.file, line=p.line)
+
+    def _check_bond_ports(self) -> None:
+        """A declared bond whose unit lacks a variable of the port: the unit and the missing port."""
         for c in self.connections:
-            if c.src_var.endswith("shaft_out_w") and c.dst_var.endswith("shaft_in_w"):
-                up_tau = c.src_var[: -len("_w")] + "_tau"
-                down_tau = c.dst_var[: -len("_w")] + "_tau"
-                back = by_dst.get((c.src_unit, up_tau))
-                if back is not None and back.src_unit == c.dst_unit and back.src_var == down_tau:
-                    bonds.append(Bond(f"{c.src_unit}-{c.dst_unit}", "mechanical", c.src_unit, c.dst_unit,
-                                      c.src_var, c.dst_var, down_tau, up_tau))
-            if c.src_var.endswith("_v") and c.dst_var.endswith("_v") and c.src_var.startswith("coil"):
-                up_i = c.src_var[:-2] + "_i"
-                down_i = c.dst_var[:-2] + "_i"
-                back = by_dst.get((c.src_unit, up_i))
-                if back is not None and back.src_unit == c.dst_unit and back.src_var == down_i:
-                    bonds.append(Bond(f"{c.src_unit}-{c.dst_unit}.{c.src_var[:-2]}", "electrical",
-                                      c.src_unit, c.dst_unit, c.src_var, c.dst_var, down_i, up_i))
+            if c.bond is None:
+                continue
+            for unit, var in ((c.src_unit, c.src_var), (c.dst_unit, c.dst_var)):
+                if var in self.units[unit].variables:
+                    continue
+                port = next((p for p in self.ports[unit].values() if p.role_of(var)), None)
+                pname = port.name if port is not None else "?"
+                role = port.role_of(var) if port is not None else "?"
+                model = self.units[unit].md.modelName
+                hint = "" if port is not None and port.declared else (
+                    f"; its variables are not named after docs/architecture.md section 3: declare its port map "
+                    f"[units.{unit}.ports.{pname}] with {', '.join(_roles(port))}")
+                raise InputError(f"bond {c.bond}: unit {unit!r} (model {model}) has no port {pname!r}: no variable "
+                                 f"{var!r} for its {role}{hint}", file=self.file, line=c.line)
+
+    def _bonds(self) -> list[Bond]:
+        """The bonds of the connections; two units coupled through a port without one are refused."""
+        bonds = []
+        for b in find_bonds(self.connections, self.ports):
+            pos = b.position
+            if pos is not None:
+                v = self.units[b.up].variables.get(pos)
+                if v is None or v.causality != "output" or v.type != "Real":
+                    pos = None  # a unit without a shaft angle output: the monitor uses speed * h
+            bonds.append(dataclasses.replace(b, position=pos))
+        lost = lost_bond(self.connections, self.ports, bonds)
+        if lost is not None:
+            flow, effort, port = lost
+            other = effort.src_unit
+            model = self.units[other].md.modelName
+            want = "shaft_in" if port.kind == "shaft" else port.name
+            raise InputError(
+                f"units {port.unit!r} and {other!r} exchange {FLOW[port.kind]} ({flow.label}, line {flow.line}) "
+                f"and {EFFORT[port.kind]} ({effort.label}) through port {port.unit}.{port.name} but form no power "
+                f"bond: unit {other!r} (model {model}) has no {port.kind} port with {flow.dst_var!r} and "
+                f"{effort.src_var!r}; declare its port map [units.{other}.ports.{want}] "
+                f"({', '.join(_roles(port))}) and a [[bonds]] entry (docs/architecture.md section 3)",
+                file=self.file, line=effort.line)
         return bonds
 
     def describe(self) -> dict:
@@ -278,9 +314,11 @@ def _a(word: str) -> str:
     return f"{'an' if word[:1].lower() in 'aeiou' else 'a'} {word}"
 
 
-def _is_backward(c: Connection) -> bool:
-    """A generalized-force connection (torque, coil current) flowing upstream."""
-    return c.dst_var.endswith("_tau") or (c.dst_var.startswith("coil") and c.dst_var.endswith("_i"))
+def _roles(port: Port | None) -> list[str]:
+    """``angle = "..."``-style hints: the roles a port of this kind needs."""
+    kind = port.kind if port is not None else "shaft"
+    example = next(roles for k, roles in CONVENTION.values() if k == kind)
+    return [f'{r} = "..."' for r in example]
 
 
 def scenario_dir(sc: Scenario) -> Path:
