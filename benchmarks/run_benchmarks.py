@@ -69,7 +69,7 @@ class _Replay:
     """
 
     def __init__(self, path: Path, stop: float):
-        from cosim.fmi.unit import _raw
+        from cosim.fmi.unit import raw_function
 
         sc = load_scenario(path, {"experiment.stop": stop})
         self.master = m = Master(System(sc), progress=False)
@@ -122,8 +122,9 @@ class _Replay:
             if u.fmi_version.startswith("3"):
                 raise RuntimeError(f"replay floor: unit {u.name} is FMI 3 (only FMI 2 is replayed)")
             dll, c = u._fmu.dll, vp(u._fmu.component)
-            fn[u.name] = (c, _raw(dll.fmi2SetReal, u.python_slave), _raw(dll.fmi2DoStep, u.python_slave),
-                          _raw(dll.fmi2GetReal, u.python_slave),
+            keep = u.python_slave
+            fn[u.name] = (c, raw_function(dll.fmi2SetReal, keep), raw_function(dll.fmi2DoStep, keep),
+                          raw_function(dll.fmi2GetReal, keep),
                           ctypes.c_int(0))  # the states are restored: earlier states may be set
         self.keep = []  # the recorded input arrays the set calls point at
         self.calls = []

@@ -230,7 +230,7 @@ def test_entity_declarations_are_refused_before_fmpy_parses(ring, tmp_path, monk
     def fmpy_must_not_parse(*a, **k):
         raise AssertionError("fmpy parsed a modelDescription with a DOCTYPE")
 
-    monkeypatch.setattr("cosim.fmi.unit.read_model_description", fmpy_must_not_parse)
+    monkeypatch.setattr("cosim.fmi.description.read_model_description", fmpy_must_not_parse)
     msg = refused(fmu, "DOCTYPE or ENTITY")
     assert "SECRET" not in msg
 

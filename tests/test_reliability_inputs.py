@@ -227,7 +227,7 @@ def test_unconnected_input_without_a_value(tmp_path, all_fmus, monkeypatch):
     # ... and an FMU read without that check meets the system check: connect it or give it a value
     import fmpy
 
-    monkeypatch.setattr("cosim.fmi.unit.read_model_description",
+    monkeypatch.setattr("cosim.fmi.description.read_model_description",
                         lambda f, validate=True: fmpy.read_model_description(f, validate=False))
     err = check(write(tmp_path, text))
     assert "input hd.shaft_out_tau is not connected and has no start value" in str(err)

@@ -74,6 +74,10 @@ from dataclasses import dataclass, field
 
 from cosim.errors import InputError
 
+# The former private helper, still imported by cosim/doe/core.py (being restructured): to be ported
+# there to cosim.fmi.description.typed_start, then this alias goes.
+from cosim.fmi.description import typed_start as _typed  # noqa: F401
+
 # ECSS-E-ST-33-01C Table 4-2 (minimum uncertainty factors of the components of resistance).
 FACTORS = {
     "theoretical": {"I": 1.1, "S": 1.2, "HM": 1.5, "FR": 3.0, "HY": 3.0, "HA": 3.0, "HD": 3.0},
@@ -87,9 +91,8 @@ TD_FACTOR = 1.25  # factor on the inertial resistance torque T_D
 SETTINGS_KEYS = {"enabled", "factors", "k_sigma", "temperatures", "acceleration", "current_tolerance",
                  "spring_torque", "harness_torque", "adhesion_torque", "inertial_torque", "output_torque"}
 
-# Model identifiers of our FMUs (fmus_src/) the analysis reads its parameters from.
-MODEL_KINDS = {"Sade": "sade", "StepperMotor": "motor", "HarmonicDrive": "hd", "SlipRing": "slip_ring",
-               "SolarArray": "solar_array"}
+# Roles (cosim.model.roles) of the units the analysis reads its parameters from.
+ANALYSED_ROLES = ("sade", "motor", "hd", "slip_ring", "solar_array")
 
 
 @dataclass
@@ -194,39 +197,21 @@ def _finite(x: float) -> float:
 
 
 def unit_parameters(scenario) -> dict[str, tuple[str, dict]]:
-    """``{unit name: (kind, parameters)}`` for our SADA units: FMU start values + the scenario's values."""
-    from fmpy import read_model_description
+    """``{unit name: (role, nominal values)}`` for our SADA units: FMU start values + the scenario's values."""
+    from cosim.fmi.description import nominal_values, read_description
+    from cosim.model.roles import role_of
 
     out = {}
     for name, spec in scenario.units.items():
         try:
-            md = read_model_description(str(spec.fmu), validate=False)
-        except Exception:  # not readable here: the run itself reports it
+            desc = read_description(spec.fmu)
+        except InputError:  # not readable here: the run itself reports it
             continue
-        ident = md.coSimulation.modelIdentifier if md.coSimulation is not None else md.modelName
-        kind = MODEL_KINDS.get(ident) or MODEL_KINDS.get(md.modelName)
-        if kind is None:
+        kind = role_of(desc)
+        if kind not in ANALYSED_ROLES:
             continue
-        params = {}
-        for v in md.modelVariables:
-            if v.start is None:
-                continue
-            params[v.name] = _typed(v.start, v.type)
-        params.update(spec.parameters)
-        out[name] = (kind, params)
+        out[name] = (kind, nominal_values(spec.parameters, desc))
     return out
-
-
-def _typed(start, vtype: str):
-    if not isinstance(start, str):
-        return start
-    if vtype in ("Real", "Float64", "Float32"):
-        return float(start)
-    if vtype.startswith(("Int", "UInt")) or vtype == "Enumeration":
-        return int(start)
-    if vtype == "Boolean":
-        return start.lower() in ("true", "1")
-    return start
 
 
 def analyze_scenario(scenario, spreads: dict[str, float] | None = None,

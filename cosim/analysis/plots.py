@@ -14,7 +14,8 @@ from cosim.analysis.records import CHANNEL_UNITS
 from cosim.analysis.spectra import MASK_AXES, Requirement
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (figures are written to files)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,9 +24,14 @@ def _plt():
     return plt
 
 
+# The former private name, still imported by cosim/doe/core.py (being restructured): to be ported there
+# to ``pyplot``, then this alias goes.
+_plt = pyplot
+
+
 def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_dir: Path,
                  requirement: Requirement | None = None, title: str = "") -> list[Path]:
-    plt = _plt()
+    plt = pyplot()
     unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
     f_a, a, f_p, p = result["_spectra"]
     files = []

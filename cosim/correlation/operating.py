@@ -80,23 +80,10 @@ class OperatingPoint:
 
 
 def unit_roles(sc: Scenario) -> dict[str, str]:
-    """Role (``sade``, ``motor``, ...) -> scenario unit name, from the FMUs' model names."""
-    from fmpy import read_model_description
+    """Role (``sade``, ``motor``, ...) -> scenario unit name, from the roles registry (cosim.model.roles)."""
+    from cosim.model.roles import unit_roles as registry_roles
 
-    by_model = {v: k for k, v in ROLE_MODELS.items()}
-    roles: dict[str, str] = {}
-    for name, spec in sc.units.items():
-        if not Path(spec.fmu).is_file():
-            raise InputError(f"unit {name!r}: FMU file {spec.fmu} does not exist (build the FMUs with "
-                             f"`python3 build_fmus.py`, or pass the folder that holds them)")
-        try:
-            model = read_model_description(str(spec.fmu), validate=False).modelName
-        except Exception:  # noqa: BLE001 - a foreign or unreadable FMU simply has no role
-            continue
-        role = by_model.get(model)
-        if role and role not in roles:
-            roles[role] = name
-    return roles
+    return registry_roles(sc)
 
 
 def operating_overrides(op: OperatingPoint, roles: dict[str, str]) -> dict[str, object]:

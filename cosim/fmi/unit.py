@@ -20,11 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from fmpy import read_model_description
 from fmpy.model_description import ModelDescription
 
 from cosim.errors import InputError, UnitFailure
-from cosim.fmi.archive import check_archive, check_binary, read_model_description_xml, safe_extract
+from cosim.fmi.archive import check_binary, safe_extract
+from cosim.fmi.description import read_description
 
 FMI_OK_MAX = 1  # ok, warning
 FMI_ERROR = 3
@@ -86,7 +86,7 @@ class Variable:
     causality: str
     variability: str
     unit: str | None
-    start: object
+    start: object  # typed (float, int, bool, str) or None: cosim.fmi.description.typed_start
     description: str
 
 
@@ -95,7 +95,7 @@ def _float_type(t: str) -> str:
                                                               else t)
 
 
-def _raw(fn, keep_gil: bool = False):
+def raw_function(fn, keep_gil: bool = False):
     """The C function behind a ctypes function, as a prototype-free callable returning int.
 
     ``keep_gil``: call without releasing the GIL (``PYFUNCTYPE``).  A pythonfmu FMU takes the GIL
@@ -123,7 +123,9 @@ class Unit:
         self.leaked = False  # returned fatal, so deliberately never freed (see _LEAKED)
         self.messages: collections.deque = collections.deque(maxlen=16)  # (status, text) of the FMU log
         self._env = next(_ENV_IDS)
-        self.md: ModelDescription = self._read(self.path)
+        desc = read_description(self.path)  # archive checks, hardened XML, schema (cosim.fmi.description)
+        self.description = desc
+        self.md: ModelDescription = desc.md
         self.fmi_version = self.md.fmiVersion
         if self.md.coSimulation is None:
             raise InputError("FMU has no co-simulation interface", file=str(self.path))
@@ -134,34 +136,16 @@ class Unit:
                 v.name, v.valueReference, _float_type(v.type), v.causality, v.variability,
                 getattr(v, "unit", None) or (v.declaredType.unit if getattr(v, "declaredType", None)
                                              is not None and hasattr(v.declaredType, "unit") else None),
-                v.start, v.description or "",
+                desc.starts.get(v.name), v.description or "",
             )
         self.guid = getattr(self.md, "guid", None) or getattr(self.md, "instantiationToken", None)
         if not self.guid:
             raise InputError("modelDescription.xml has no guid / instantiationToken", file=str(self.path))
-        check_binary(self.path, self.fmi_version, self.md.coSimulation.modelIdentifier, self._infos)
-        del self._infos
+        check_binary(self.path, self.fmi_version, self.md.coSimulation.modelIdentifier, list(desc.entries))
         self.dependencies = self._read_dependencies()
         self.time = 0.0
 
     # --- model description -----------------------------------------------------------
-    def _read(self, path: Path) -> ModelDescription:
-        """Archive checks, hardened XML parse (no DTD/entities), then fmpy's schema validation;
-        every problem is one line naming the FMU."""
-        from fmpy.model_description import ValidationError
-
-        self._infos = check_archive(path)
-        read_model_description_xml(path, self._infos)
-        try:
-            return read_model_description(str(path), validate=True)
-        except ValidationError as exc:
-            problems = [" ".join(str(p).split()) for p in exc.problems] or ["unknown problem"]
-            more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
-            raise InputError(f"modelDescription.xml fails the FMI schema: {problems[0]}{more}",
-                             file=str(path)) from None
-        except Exception as exc:
-            raise InputError(f"invalid modelDescription.xml: {_one_line(exc)}", file=str(path)) from None
-
     def _read_dependencies(self) -> dict[str, tuple[str, ...] | None]:
         """Output name -> names of the inputs it depends on directly (None: unknown = all)."""
         deps: dict[str, tuple[str, ...] | None] = {}
@@ -339,9 +323,9 @@ class Unit:
             # ctypes then converts nothing, which saves 2-3 us per call (benchmarks/).
             vp, sz, dbl = ctypes.c_void_p, ctypes.c_size_t, ctypes.c_double
             keep = self.python_slave
-            set_f = _raw(dll.fmi2SetReal, keep)
-            get_f = _raw(dll.fmi2GetReal, keep)
-            step_f = _raw(dll.fmi2DoStep, keep)
+            set_f = raw_function(dll.fmi2SetReal, keep)
+            get_f = raw_function(dll.fmi2GetReal, keep)
+            step_f = raw_function(dll.fmi2DoStep, keep)
             c = vp(comp)
             in_args = (c, ctypes.cast(self._in_vr, vp), sz(self.n_in), ctypes.cast(self._in_ptr, vp))
             out_args = (c, ctypes.cast(self._out_vr, vp), sz(self.n_out), ctypes.cast(self._out_ptr, vp))

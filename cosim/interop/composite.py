@@ -38,6 +38,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from cosim.errors import CosimError, InputError
+from cosim.model.roles import role_of
 from cosim.model.scenario import Scenario
 
 LOAD_OUTPUTS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
@@ -309,8 +310,9 @@ def _pythonfmu_sources(fmu: Path) -> tuple[str, dict[str, bytes], object]:
     """(unit module name, {file name: code} of its resources/*.py, model description)."""
     import zipfile
 
-    from fmpy import read_model_description
+    from cosim.fmi.description import read_description
 
+    md = read_description(fmu).md  # the archive checks come first: an FMU is untrusted input
     with zipfile.ZipFile(fmu) as zf:
         names = zf.namelist()
         if "resources/slavemodule.txt" not in names:
@@ -321,7 +323,7 @@ def _pythonfmu_sources(fmu: Path) -> tuple[str, dict[str, bytes], object]:
                  if n.startswith("resources/") and n.endswith(".py") and n.count("/") == 1}
     if f"{module}.py" not in files:
         raise InputError(f"FMU resources have no {module}.py", file=str(fmu))
-    return module, files, read_model_description(str(fmu), validate=False)
+    return module, files, md
 
 
 def composite_config(sc: Scenario) -> tuple[dict, dict[str, bytes]]:
@@ -358,7 +360,7 @@ def composite_config(sc: Scenario) -> tuple[dict, dict[str, bytes]]:
     if len(loads) != 1:
         raise InputError("export-fmu needs exactly one unit with the interface loads Fx, Fy, Fz, Tx, Ty, Tz "
                          f"(found {len(loads)})", file=str(sc.path))
-    sade = [n for n, u in system.units.items() if modules[n][1] == "Sade"
+    sade = [n for n, u in system.units.items() if role_of(u.description) == "sade"
             and "step_rate" in u.variables and "direction" in u.variables]
     if len(sade) != 1:
         raise InputError("export-fmu needs exactly one SADE unit (model Sade with step_rate and direction) for "

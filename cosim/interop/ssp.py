@@ -541,13 +541,13 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
 
 def _default_step(units: dict[str, UnitSpec]) -> float:
     """No master annotation: the smallest default step of the FMUs, else 1e-4 s."""
-    from fmpy import read_model_description
+    from cosim.fmi.description import read_description
 
     steps = []
     for spec in units.values():
         try:
-            md = read_model_description(str(spec.fmu), validate=False)
-        except Exception:
+            md = read_description(spec.fmu).md
+        except InputError:  # refused here, it is refused with its reason when the system is built
             continue
         de = md.defaultExperiment
         if de is not None and de.stepSize:

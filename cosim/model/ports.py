@@ -185,7 +185,7 @@ def parse_port_maps(unit: str, table, file: Path, line_of) -> dict[str, Port]:
         variables = []
         for role in PORT_ROLES[kind]:
             if role in entries:
-                variables.append((role, _port_variable(entries[role], lambda m, r=role: err(m, pname, r))))
+                variables.append((role, _port_variable(entries[role], lambda m, r=role, q=pname: err(m, q, r))))
         ports[pname] = Port(unit, pname, kind, tuple(variables), line_of("units", unit, "ports", pname))
     return ports
 

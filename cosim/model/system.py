@@ -19,8 +19,18 @@ from pathlib import Path
 
 from cosim.errors import InputError
 from cosim.fmi.unit import Unit
-from cosim.model.ports import (CONVENTION, EFFORT, FLOW, Bond, Direction, Port, classify, find_bonds, lost_bond,
-                               unit_ports)
+from cosim.model.ports import (
+    CONVENTION,
+    EFFORT,
+    FLOW,
+    Bond,
+    Direction,
+    Port,
+    classify,
+    find_bonds,
+    lost_bond,
+    unit_ports,
+)
 from cosim.model.scenario import Scenario
 
 __all__ = ["Bond", "System", "scenario_dir"]

@@ -26,15 +26,13 @@ from cosim.testbench.record_io import Facility, TestPoint, write_record
 
 
 def nominal_value(sc, unit: str, name: str) -> float:
-    from fmpy import read_model_description
+    """The scenario's value of ``unit.name``, else its FMU start value (cosim.fmi.description)."""
+    from cosim.fmi.description import scenario_nominal
 
-    if name in sc.units[unit].parameters:
-        return float(sc.units[unit].parameters[name])
-    md = read_model_description(str(sc.units[unit].fmu), validate=False)
-    for v in md.modelVariables:
-        if v.name == name:
-            return float(v.start)
-    raise InputError(f"unit {unit!r} has no parameter {name!r}")
+    value = scenario_nominal(sc, unit, name)
+    if value is None:
+        raise InputError(f"unit {unit!r} has no parameter {name!r}")
+    return float(value)
 
 
 def make_record(stem: str | Path, point: TestPoint | None = None, hidden: dict | None = None,

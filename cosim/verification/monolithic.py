@@ -68,8 +68,8 @@ SAMPLE_TOL = 1.0e-9  # same quantiser tolerance as fmus_src/sade.py
 MODES = ("microstep", "fullstep_current", "fullstep_voltage")
 
 # Model class of each unit of the chain (scenario units are found by FMU model name).
-MODEL_KEYS = {"Sade": "sade", "StepperMotor": "motor", "HarmonicDrive": "hd", "SlipRing": "slip_ring",
-              "InterfaceLoads": "loads"}
+# roles (cosim.model.roles) of the units this reference models
+MODEL_ROLES = ("sade", "motor", "hd", "slip_ring", "loads")
 
 STATE_NAMES = ("motor_phi", "motor_w", "coil1_i", "coil2_i", "hd_phi", "hd_w",
                "q_motor", "q_hd", "q_slip_ring")
@@ -100,31 +100,20 @@ def params_from_scenario(scenario) -> dict:
 
     Start values of each FMU's modelDescription, overridden by the scenario's parameters:
     ``{"sade": {...}, "motor": {...}, "hd": {...}, "slip_ring": {...}, "loads": {...}}``.
-    Units are recognised by their model name; a SolarArray is rejected (not in this model).
+    Units are recognised by their role (cosim.model.roles); a SolarArray is rejected (not in this model).
     """
-    from fmpy import read_model_description
+    from cosim.fmi.description import nominal_values, read_description
+    from cosim.model.roles import role_of
 
     out: dict[str, dict] = {}
     for name, spec in scenario.units.items():
-        md = read_model_description(str(spec.fmu))
-        key = MODEL_KEYS.get(md.modelName)
-        if key is None:
-            raise ValueError(f"unit {name!r} ({md.modelName}) is not part of the breadboard reference")
+        desc = read_description(spec.fmu)
+        key = role_of(desc)
+        if key not in MODEL_ROLES:
+            raise ValueError(f"unit {name!r} ({desc.model_name}) is not part of the breadboard reference")
         if key in out:
-            raise ValueError(f"two units of model {md.modelName} in the scenario")
-        p = {}
-        for v in md.modelVariables:
-            if v.causality != "parameter":
-                continue
-            if v.type == "Real":
-                p[v.name] = float(v.start)
-            elif v.type == "Integer":
-                p[v.name] = int(v.start)
-            else:
-                p[v.name] = v.start
-        for k, val in spec.parameters.items():
-            p[k] = val
-        out[key] = p
+            raise ValueError(f"two units of model {desc.model_name} in the scenario")
+        out[key] = nominal_values(spec.parameters, desc, ("parameter",))
     for key in ("sade", "motor", "hd", "slip_ring"):
         if key not in out:
             raise ValueError(f"the scenario has no {key} unit")
