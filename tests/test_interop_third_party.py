@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from conftest import load_with_fmus
@@ -122,3 +124,140 @@ def test_fmi3_unit_viscous_load(all_fmus, tp_dir):
     w, tau = r.column("motor.shaft_out_w"), r.column("dyno.torque")
     np.testing.assert_allclose(tau, 0.02 + 1e-3 * w, rtol=1e-14, atol=1e-18)  # feed-through at every point
     assert np.ptp(tau) > 0
+
+
+# --- ports and bonds (issue 17): a swapped unit keeps every bond or is refused --------------------------
+def _bond_names(sc) -> list[str]:
+    return [b.name for b in System(sc).bonds]
+
+
+@needs_gcc
+@pytest.mark.parametrize("ours,theirs", [("breadboard.toml", "breadboard_c_slip_ring.toml"),
+                                         ("septa24_flight_microstep.toml", "flight_microstep_c_slip_ring.toml")])
+def test_c_slip_ring_keeps_every_bond_of_its_scenario(all_fmus, tp_dir, ours, theirs):
+    ov = {"experiment.stop": 0.01}
+    a, b = load_with_fmus(ours, all_fmus, ov), third_party_scenario(theirs, all_fmus, tp_dir, ov)
+    assert _bond_names(b) == _bond_names(a) and "hd-slip_ring" in _bond_names(a)
+    ra, rb = run_scenario(a, progress=False), run_scenario(b, progress=False)
+    assert list(rb.bond_summary) == list(ra.bond_summary)  # results.meta.json "bonds"
+    # the bond carries the C unit's own variables; its energy ledger is ours (same equations)
+    bond = next(x for x in System(b).bonds if x.name == "hd-slip_ring")
+    assert (bond.up_flow, bond.down_flow, bond.down_effort, bond.up_effort, bond.position) == \
+        ("shaft_out_w", "speed_in", "reaction_torque", "shaft_out_tau", "shaft_out_phi")
+    for key in ("energy_transferred_J", "energy_residual_abs_J"):
+        x, y = ra.bond_summary["hd-slip_ring"][key], rb.bond_summary["hd-slip_ring"][key]
+        assert abs(x - y) <= 1e-6 * abs(x) + 1e-15, (key, x, y)
+    if "breadboard" in ours:
+        assert rb.bond_summary["hd-slip_ring"]["energy_transferred_J"] > 0
+
+
+@needs_gcc
+def test_foreign_port_names_join_through_the_port_map(all_fmus, tp_dir):
+    from cosim.model.ports import Direction, Kind
+
+    sc = third_party_scenario("flight_microstep_c_slip_ring.toml", all_fmus, tp_dir, {"experiment.stop": 0.01})
+    system = System(sc)
+    conns = {(c.src_unit, c.src_var, c.dst_unit, c.dst_var): c for c in system.connections}
+    # rad -> deg into the C unit, deg -> rad out of it: the factor of the port map, both ways
+    assert conns[("hd", "shaft_out_phi", "slip_ring", "angle_in_deg")].factor == 57.29577951308232
+    assert conns[("slip_ring", "angle_out_deg", "solar_array", "shaft_in_phi")].factor == 0.017453292519943295
+    back = conns[("solar_array", "shaft_in_tau", "slip_ring", "load_torque")]
+    assert back.direction is Direction.BACKWARD and back.kind is Kind.TORQUE and back.bond == "slip_ring-solar_array"
+    fwd = conns[("slip_ring", "speed_out", "solar_array", "shaft_in_w")]
+    assert fwd.direction is Direction.FORWARD and fwd.kind is Kind.MOTION
+    assert conns[("motor", "housing_tz", "loads", "housing_tz_1")].kind is Kind.SIGNAL
+    # without experiment.order, the declared directions give the upstream-first order
+    assert sc.experiment.order is None
+    assert system.order == ["sade", "motor", "hd", "slip_ring", "solar_array", "loads"]
+    # an angle in degrees is not a displacement in rad: that bond's monitor uses speed * h
+    assert next(b for b in system.bonds if b.name == "slip_ring-solar_array").position is None
+
+
+def _rewritten(tmp_path, name: str, edit) -> Path:
+    from interop_support import ROOT, THIRD_PARTY
+
+    text = (THIRD_PARTY / "scenarios" / name).read_text().replace('"../../', f'"{ROOT}/')
+    path = tmp_path / name
+    path.write_text(edit(text))
+    return path
+
+
+def _without_port_map(text: str) -> str:
+    start = text.index("[units.slip_ring.ports.shaft_in]")
+    return text[:start] + text[text.index("\n[units.loads]"):]
+
+
+@needs_gcc
+def test_swapped_unit_without_its_port_map_is_refused(all_fmus, tp_dir, tmp_path):
+    from cosim.errors import InputError
+    from cosim.model.scenario import load_scenario, use_fmu_dir
+
+    path = _rewritten(tmp_path, "breadboard_c_slip_ring.toml", _without_port_map)
+    sc = load_scenario(path)
+    use_fmu_dir(sc, all_fmus)
+    use_fmu_dir(sc, tp_dir)
+    with pytest.raises(InputError) as exc:
+        System(sc)
+    msg, text = str(exc.value), path.read_text()
+    line = text.splitlines().index('to = "slip_ring"')  # 0-based line of `to`: the [[bonds]] header above it
+    assert msg.startswith(f"{path}:{line - 1}: bond hd-slip_ring: unit 'slip_ring' (model BrushSlipRing) has no port "
+                          "'shaft_in'"), msg
+    assert "[units.slip_ring.ports.shaft_in]" in msg
+
+
+@needs_gcc
+def test_coupling_without_a_bond_is_refused(all_fmus, tp_dir, tmp_path):
+    """The old form of the scenario (plain connections, no port map) no longer loses the bond silently."""
+    from cosim.errors import InputError
+    from cosim.model.scenario import load_scenario, use_fmu_dir
+
+    def old_form(text: str) -> str:
+        text = _without_port_map(text)
+        return text.replace('[[bonds]]\nfrom = "hd"\nto = "slip_ring"\n', '''[[connections]]
+from = "hd.shaft_out_phi"
+to = "slip_ring.angle_in_deg"
+factor = 57.29577951308232
+[[connections]]
+from = "hd.shaft_out_w"
+to = "slip_ring.speed_in"
+[[connections]]
+from = "slip_ring.reaction_torque"
+to = "hd.shaft_out_tau"
+''')
+
+    path = _rewritten(tmp_path, "breadboard_c_slip_ring.toml", old_form)
+    sc = load_scenario(path)
+    use_fmu_dir(sc, all_fmus)
+    use_fmu_dir(sc, tp_dir)
+    with pytest.raises(InputError) as exc:
+        System(sc)
+    msg = str(exc.value)
+    line = path.read_text().splitlines().index('from = "slip_ring.reaction_torque"')  # 0-based: its header
+    assert msg.startswith(f"{path}:{line}: units 'hd' and 'slip_ring' exchange speed"), msg
+    assert "port hd.shaft_out" in msg and "(model BrushSlipRing) has no shaft port" in msg
+    assert "[units.slip_ring.ports.shaft_in]" in msg
+
+
+@needs_gcc
+def test_port_map_errors_name_the_line(all_fmus, tp_dir, tmp_path):
+    from cosim.errors import InputError
+    from cosim.model.scenario import load_scenario, use_fmu_dir
+
+    cases = {
+        "unknown role": (lambda t: t.replace('speed = "speed_in"', 'sped = "speed_in"'), "did you mean 'speed'?"),
+        "no torque": (lambda t: t.replace('torque = "reaction_torque"\n', "", 1), "needs its torque variable"),
+        "bad factor": (lambda t: t.replace("factor = 57.29577951308232 }", "factor = 0 }", 1), "non-zero"),
+        "unknown variable": (lambda t: t.replace('"speed_in"', '"speed_inn"'), "has no variable 'speed_inn'"),
+    }
+    for what, (edit, needle) in cases.items():
+        path = _rewritten(tmp_path, "breadboard_c_slip_ring.toml", edit)
+        with pytest.raises(InputError) as exc:
+            sc = load_scenario(path)
+            use_fmu_dir(sc, all_fmus)
+            use_fmu_dir(sc, tp_dir)
+            System(sc)
+        msg = str(exc.value)
+        assert needle in msg and msg.startswith(f"{path}:") and "units.slip_ring.ports.shaft_in" in msg, (what, msg)
+        header = path.read_text().splitlines().index("[units.slip_ring.ports.shaft_in]    # the driving shaft "
+                                                     "(from the Harmonic Drive)") + 1
+        assert exc.value.line is not None and exc.value.line >= header, (what, msg)

@@ -40,6 +40,7 @@ from pathlib import Path, PurePosixPath
 from lxml import etree
 
 from cosim.errors import InputError
+from cosim.model.ports import attach_bonds, bond_declarations, classify, declared_ports, parse_port_maps, unit_ports
 from cosim.model.scenario import ALGORITHMS, EXTRAPOLATIONS, Connection, Experiment, Scenario, UnitSpec, apply_overrides
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -225,6 +226,13 @@ def export_ssp(sc: Scenario, out: str | Path, shim: bool = True) -> Path:
     if analysis:
         a = etree.SubElement(master, _q("sada", "Analysis"), encoding="application/json")
         a.text = json.dumps(analysis, sort_keys=True)
+    # SSP has no port or bond concept: the port maps and the bonds travel in the annotation (the
+    # connections themselves are ordinary SSP connections, so other tools run the same system)
+    ports = sc.ports or {n: unit_ports(n, {}) for n in sc.units}
+    bonds = {"ports": declared_ports(ports), "bonds": bond_declarations(sc.connections, ports)}
+    if bonds["ports"] or bonds["bonds"]:
+        b = etree.SubElement(master, _q("sada", "Bonds"), encoding="application/json")
+        b.text = json.dumps(bonds, sort_keys=True)
 
     ssv = etree.Element(_q("ssv", "ParameterSet"), nsmap={"ssv": SSV_NS}, version="1.0", name=PARAMETER_SET)
     params = etree.SubElement(ssv, _q("ssv", "Parameters"))
@@ -476,6 +484,7 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
     decimation = 1
     analysis: dict = {}
     de = xml.find("ssd:DefaultExperiment", NS)
+    bonds_doc: dict = {}  # port maps and bonds (our annotation); without it: the naming convention
     master = None
     step_given = False
     if de is not None:
@@ -509,6 +518,14 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
             decimation = int(rec.get("decimation", "1"))
             if rec.get("all", "true") == "false":
                 record = [v.get("name") for v in rec.findall("sada:Variable", NS)]
+        bd = master.find("sada:Bonds", NS)
+        if bd is not None and bd.text:
+            try:
+                bonds_doc = json.loads(bd.text)
+            except json.JSONDecodeError as exc:
+                raise InputError(f"annotation {ANNOTATION_TYPE}: bonds are not JSON: {exc}", file=file) from None
+            if not isinstance(bonds_doc, dict):
+                raise InputError(f"annotation {ANNOTATION_TYPE}: bonds must be a JSON object", file=file)
         an = master.find("sada:Analysis", NS)
         if an is not None and an.text:
             try:
@@ -533,7 +550,14 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
            "record": {"variables": record, "decimation": decimation} if record is not None
            else {"decimation": decimation},
            "analysis": analysis}
-    sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, "")
+    maps = bonds_doc.get("ports") or {}
+    for n in maps:
+        if n not in units:
+            raise InputError(f"annotation {ANNOTATION_TYPE}: port map of unknown component {n!r}", file=file)
+        raw["units"][n]["ports"] = maps[n]
+    ports = {n: unit_ports(n, parse_port_maps(n, maps.get(n, {}), path, lambda *k: None)) for n in units}
+    conns = attach_bonds([classify(c, ports) for c in conns], ports, list(bonds_doc.get("bonds") or []), file)
+    sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, "", ports)
     if overrides:
         apply_overrides(sc, overrides)
     return sc

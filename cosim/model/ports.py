@@ -355,3 +355,39 @@ def lost_bond(connections, ports: dict[str, dict[str, Port]], bonds: list[Bond])
         if flow is not None:
             return flow, c, port
     return None
+
+
+# --- carrying ports and bonds through formats that have no such concept (SSP) --------------------
+def declared_ports(ports: dict[str, dict[str, Port]]) -> dict[str, dict[str, dict]]:
+    """The port maps of a scenario as plain data (``unit -> port -> role -> variable``)."""
+    return {u: {p.name: p.describe() for p in ps.values() if p.declared} for u, ps in ports.items()
+            if any(p.declared for p in ps.values())}
+
+
+def bond_declarations(connections, ports: dict[str, dict[str, Port]]) -> list[dict]:
+    """The bonds the connections form, as plain data (name, kind, ``unit.port`` ends)."""
+    return [{"name": b.name, "kind": b.kind, "from": f"{b.up}.{b.up_port}", "to": f"{b.down}.{b.down_port}"}
+            for b in find_bonds(connections, ports)]
+
+
+def attach_bonds(connections, ports: dict[str, dict[str, Port]], declared: list[dict], file: str) -> list:
+    """Mark the connections of each ``declared`` bond (:func:`bond_declarations`) as that bond's.
+
+    A declared bond the connections do not form is an :class:`InputError` naming it."""
+    found = {b.name: b for b in find_bonds(connections, ports)}
+    member: dict[tuple[str, str, str, str], str] = {}
+    for d in declared:
+        if not isinstance(d, dict):
+            raise InputError(f"a bond declaration must be a table (name, kind, from, to), got {d!r}", file=file)
+        b = found.get(d.get("name"))
+        if b is None or f"{b.up}.{b.up_port}" != d.get("from") or f"{b.down}.{b.down_port}" != d.get("to"):
+            raise InputError(f"bond {d.get('name')!r} ({d.get('from')} -> {d.get('to')}) is declared but its "
+                             "connections do not form it", file=file)
+        up, down = ports[b.up][b.up_port], ports[b.down][b.down_port]
+        for role, pv in up.variables:
+            other = down.get(role)
+            if other is not None:
+                member[(b.up, pv.name, b.down, other.name)] = b.name
+                member[(b.down, other.name, b.up, pv.name)] = b.name
+    return [dataclasses.replace(c, bond=member[k]) if (k := (c.src_unit, c.src_var, c.dst_unit, c.dst_var)) in member
+            else c for c in connections]
