@@ -89,9 +89,27 @@ def test_linear_transformations_are_exported(all_fmus, tmp_path):
     back = load_ssp(path)
     conv = [x for x in back.connections if x.dst_var == "angle_in_deg"][0]
     assert conv.factor == 180.0 / math.pi  # fmpy's reader drops ssc:LinearTransformation; ours does not
+    # SSP has no port concept: the C unit's port map and the bonds travel in our annotation
+    from cosim.model.system import System
+
+    bonds = json.loads(root.find(f"ssd:DefaultExperiment/ssd:Annotations/ssc:Annotation[@type='{ANNOTATION_TYPE}']"
+                                 "/sada:Master/sada:Bonds", NS).text)
+    assert bonds["ports"]["slip_ring"]["shaft_in"]["torque"] == "reaction_torque"
+    assert {"name": "hd-slip_ring", "kind": "mechanical", "from": "hd.shaft_out", "to": "slip_ring.shaft_in"} \
+        in bonds["bonds"]
+    assert [b.name for b in System(back).bonds] == [b.name for b in System(sc).bonds] == \
+        ["sade-motor.coil1", "sade-motor.coil2", "motor-hd", "hd-slip_ring"]
+    assert back.ports["slip_ring"]["shaft_in"] == sc.ports["slip_ring"]["shaft_in"]
     a = run_scenario(sc, progress=False)
     b = run_scenario(back, progress=False)
     np.testing.assert_array_equal(a.data, b.data)
+    assert list(a.bond_summary) == list(b.bond_summary)
+    # a bond the annotation declares but the connections do not form is refused, by name
+    text = zipfile.ZipFile(path).read("SystemStructure.ssd").decode()
+    _rewrite(path, "SystemStructure.ssd", text.replace('startConnector="reaction_torque"',
+                                                        'startConnector="case_torque"'))
+    with pytest.raises(InputError, match="bond 'hd-slip_ring' .* is declared but its connections do not form it"):
+        load_ssp(path)
 
 
 def test_round_trip_gives_the_same_results(breadboard_ssp):

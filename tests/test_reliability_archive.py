@@ -307,3 +307,59 @@ def test_hostile_fmu_in_a_scenario_exits_2_from_the_cli(ring, tmp_path):
     assert len(lines) == 1 and lines[0].startswith(f"error: {sc}:5: units.ring: {fmu}: ")
     assert "path traversal" in lines[0] and "Traceback" not in p.stderr
     assert list(box.iterdir()) == [] and not (tmp_path.parent / "evil.txt").exists()
+
+
+# --- the one model-description reader (issue 17) ----------------------------------------------------
+def test_every_description_reader_is_the_hardened_one(ring, tmp_path, monkeypatch):
+    """Roles, motorization parameters and the monolithic reference read through cosim.fmi.description:
+    a hostile archive never reaches fmpy's parser, whichever client asks."""
+    from cosim.analysis.motorization import unit_parameters
+    from cosim.fmi.description import read_description
+    from cosim.model.roles import unit_roles
+    from cosim.model.scenario import Scenario, UnitSpec
+    from cosim.verification.monolithic import params_from_scenario
+
+    fmu = with_md(ring, tmp_path, with_doctype(ring, '<!ENTITY a "INJECTED">', "&a;"))
+
+    def fmpy_must_not_parse(*a, **k):
+        raise AssertionError("fmpy parsed a modelDescription with a DOCTYPE")
+
+    monkeypatch.setattr("cosim.fmi.description.read_model_description", fmpy_must_not_parse)
+    with pytest.raises(InputError, match="DOCTYPE or ENTITY"):
+        read_description(fmu)
+    sc = Scenario(tmp_path / "s.toml", None, {"ring": UnitSpec("ring", fmu)}, [], None, 1, {}, {}, "")
+    assert unit_roles(sc) == {}  # an unreadable FMU has no role
+    assert unit_parameters(sc) == {}
+    with pytest.raises(InputError, match="DOCTYPE or ENTITY"):
+        params_from_scenario(sc)
+
+
+def test_typed_start_values_and_the_nominal_rule(ring, tmp_path):
+    from cosim.fmi.description import nominal, nominal_values, read_description, typed_start
+    from cosim.model.roles import role_of
+
+    d = read_description(ring)
+    assert role_of(d) == "slip_ring" and d.model_name == "SlipRing"
+    reals = [v.name for v in d.md.modelVariables if v.type == "Real" and v.start is not None]
+    assert reals and all(type(d.starts[n]) is float for n in reals)
+    p = reals[0]
+    assert nominal({}, d, p) == d.starts[p] and nominal({p: 2.5}, d, p) == 2.5
+    assert nominal({}, d, "nope", 7) == 7
+    values = nominal_values({p: 2.5}, d, ("parameter",))
+    assert values[p] == 2.5 and all(d.causality(k) == "parameter" for k in values if k != p)
+    assert typed_start("true", "Boolean") is True and typed_start("3", "Int32") == 3
+    assert typed_start("1e-3", "Float64") == 1e-3 and typed_start("x", "String") == "x"
+    with pytest.raises(InputError, match="start value 'abc' is not a valid Real"):
+        typed_start("abc", "Real", "k", ring)
+
+
+def test_no_module_reads_model_descriptions_around_the_hardened_reader():
+    """fmpy's reader is called in cosim/fmi/description.py only.  PENDING: modules being restructured
+    by others, to be ported to cosim.fmi.description (then removed from this set)."""
+    pending = {"cosim/doe/core.py", "cosim/correlation/loop.py"}
+    offenders = []
+    for path in (ROOT / "cosim").rglob("*.py"):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel != "cosim/fmi/description.py" and "read_model_description(" in path.read_text():
+            offenders.append(rel)
+    assert sorted(offenders) == sorted(pending & set(offenders)), offenders
