@@ -99,7 +99,8 @@ def test_linear_transformations_are_exported(all_fmus, tmp_path):
         in bonds["bonds"]
     assert [b.name for b in System(back).bonds] == [b.name for b in System(sc).bonds] == \
         ["sade-motor.coil1", "sade-motor.coil2", "motor-hd", "hd-slip_ring"]
-    assert back.ports["slip_ring"]["shaft_in"] == sc.ports["slip_ring"]["shaft_in"]
+    a_port, b_port = sc.ports["slip_ring"]["shaft_in"], back.ports["slip_ring"]["shaft_in"]
+    assert (b_port.kind, b_port.variables, b_port.declared) == (a_port.kind, a_port.variables, True)
     a = run_scenario(sc, progress=False)
     b = run_scenario(back, progress=False)
     np.testing.assert_array_equal(a.data, b.data)

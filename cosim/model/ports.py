@@ -90,7 +90,8 @@ class Port:
     unit, name : the unit and the port's name (``shaft_in``, ``shaft_out``, ``coil1``, ...).
     kind : ``shaft`` (angle rad, speed rad/s, torque N.m) or ``coil`` (voltage V, current A).
     variables : role -> :class:`PortVariable`.
-    line : line of its port map in the scenario, None for the naming convention.
+    line : line of its port map in the scenario (None: the convention, or a port map from SSP).
+    declared : from a port map (True) or from the naming convention of section 3 (False).
     """
 
     unit: str
@@ -98,11 +99,7 @@ class Port:
     kind: str
     variables: tuple[tuple[str, PortVariable], ...]
     line: int | None = None
-
-    @property
-    def declared(self) -> bool:
-        """From a port map (True) or from the naming convention of section 3 (False)."""
-        return self.line is not None or self.name not in CONVENTION
+    declared: bool = True
 
     def get(self, role: str) -> PortVariable | None:
         return dict(self.variables).get(role)
@@ -203,7 +200,7 @@ def _port_variable(value, err) -> PortVariable:
 
 def unit_ports(unit: str, declared: dict[str, Port]) -> dict[str, Port]:
     """Every port of a unit: the naming convention, overridden by its port map."""
-    ports = {name: Port(unit, name, kind, tuple((r, PortVariable(v)) for r, v in roles.items()))
+    ports = {name: Port(unit, name, kind, tuple((r, PortVariable(v)) for r, v in roles.items()), declared=False)
              for name, (kind, roles) in CONVENTION.items()}
     ports.update(declared)
     return ports
