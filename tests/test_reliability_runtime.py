@@ -42,13 +42,15 @@ fmu = "{bad}"
 [units.bad.parameters]
 {params}
 
-[[connections]]
-from = "ring.shaft_out_w"
-to = "bad.u"
+# the failing unit loads the slip ring's shaft: its port map makes that coupling a bond
+# (plain connections through a port without a bond are refused, docs/architecture.md section 3)
+[units.bad.ports.shaft_in]
+speed = "u"
+torque = "y"
 
-[[connections]]
-from = "bad.y"
-to = "ring.shaft_out_tau"
+[[bonds]]
+from = "ring"
+to = "bad"
 
 [record]
 variables = ["ring.shaft_out_w", "bad.y", "ring.shaft_in_tau"]

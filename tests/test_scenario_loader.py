@@ -49,6 +49,41 @@ def test_valid_scenario_loads_and_expands_bonds(tmp_path, all_fmus):
     labels = [c.label for c in sc.connections]
     assert labels == ["motor.shaft_out_phi -> hd.shaft_in_phi", "motor.shaft_out_w -> hd.shaft_in_w",
                       "hd.shaft_in_tau -> motor.shaft_out_tau"]
+    # each connection carries its direction, kind and bond; the Bond its explicit variables
+    assert [(c.direction, c.kind, c.bond) for c in sc.connections] == [
+        ("forward", "mechanical motion", "motor-hd"), ("forward", "mechanical motion", "motor-hd"),
+        ("backward", "mechanical torque", "motor-hd")]
+    from cosim.model.system import System
+
+    (bond,) = System(sc).bonds
+    assert (bond.name, bond.kind, bond.up, bond.down, bond.up_flow, bond.down_flow, bond.down_effort,
+            bond.up_effort, bond.position) == ("motor-hd", "mechanical", "motor", "hd", "shaft_out_w", "shaft_in_w",
+                                               "shaft_in_tau", "shaft_out_tau", "shaft_out_phi")
+
+
+def test_bond_ends_may_name_their_ports(tmp_path, all_fmus):
+    text = BASE.format(fmus=all_fmus).replace('from = "motor"\nto = "hd"',
+                                              'from = "motor.shaft_out"\nto = "hd.shaft_in"')
+    labels = [c.label for c in load_scenario(write(tmp_path, text)).connections]
+    assert labels[1] == "motor.shaft_out_w -> hd.shaft_in_w"
+    err = error_of(write(tmp_path, text.replace('"hd.shaft_in"', '"hd.shaft_middle"'), "b.toml"))
+    assert "unit 'hd' has no shaft port 'shaft_middle' (its shaft ports: shaft_in, shaft_out)" in str(err)
+    assert err.line == 13  # the [[bonds]] header
+    err = error_of(write(tmp_path, text.replace('to = "hd.shaft_in"', 'to = "hd.shaft_in"\nkind = "coils"'), "c.toml"))
+    assert "only a shaft bond names its port" in str(err)
+
+
+def test_plain_connections_between_ports_form_the_bond(tmp_path, all_fmus):
+    """A scenario written connection by connection (as the correlation writes it) keeps its bond."""
+    from cosim.model.system import System
+
+    conns = "".join(f'[[connections]]\nfrom = "{a}"\nto = "{b}"\n' for a, b in [
+        ("motor.shaft_out_phi", "hd.shaft_in_phi"), ("motor.shaft_out_w", "hd.shaft_in_w"),
+        ("hd.shaft_in_tau", "motor.shaft_out_tau")])
+    text = BASE.format(fmus=all_fmus).split("[[bonds]]")[0] + conns
+    system = System(load_scenario(write(tmp_path, text)))
+    assert [b.name for b in system.bonds] == ["motor-hd"]
+    assert [c.direction for c in system.connections] == ["forward", "forward", "backward"]
 
 
 @pytest.mark.parametrize("snippet, message, line", [

@@ -16,6 +16,9 @@ also carries the same values inline as the parameter set ``scenario`` (``ecos si
 order, rates, extrapolation, tolerances, recorded variables, analysis) go into the default
 experiment's annotation ``org.sada-cosim.engine.master``.
 
+SSP has no port or bond concept: the port maps and the bonds travel as JSON in ``<sada:Bonds>``
+of that annotation (docs/architecture.md section 3); the connections are ordinary SSP ones.
+
 Import (:func:`load_ssp`) reads any SSP 1.0 file with fmpy's reader (schema validation on),
 completes what that reader drops (linear transformations, the default experiment, connector
 kinds) from the XML, and returns a :class:`cosim.model.scenario.Scenario`.  Unsupported content
@@ -518,25 +521,13 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
             decimation = int(rec.get("decimation", "1"))
             if rec.get("all", "true") == "false":
                 record = [v.get("name") for v in rec.findall("sada:Variable", NS)]
-        bd = master.find("sada:Bonds", NS)
-        if bd is not None and bd.text:
-            try:
-                bonds_doc = json.loads(bd.text)
-            except json.JSONDecodeError as exc:
-                raise InputError(f"annotation {ANNOTATION_TYPE}: bonds are not JSON: {exc}", file=file) from None
-            if not isinstance(bonds_doc, dict):
-                raise InputError(f"annotation {ANNOTATION_TYPE}: bonds must be a JSON object", file=file)
-        an = master.find("sada:Analysis", NS)
-        if an is not None and an.text:
-            try:
-                analysis = json.loads(an.text)
-            except json.JSONDecodeError as exc:
-                raise InputError(f"annotation {ANNOTATION_TYPE}: analysis is not JSON: {exc}", file=file) from None
-            if analysis.get("requirement"):
-                req = PurePosixPath(analysis["requirement"]).as_posix()
-                if req not in names_in_zip:
-                    raise InputError(f"analysis.requirement {req!r} is not in the archive", file=file)
-                analysis["requirement"] = str(root / req)
+        bonds_doc = _json_element(master, "Bonds", file)
+        analysis = _json_element(master, "Analysis", file)
+        if analysis.get("requirement"):
+            req = PurePosixPath(analysis["requirement"]).as_posix()
+            if req not in names_in_zip:
+                raise InputError(f"analysis.requirement {req!r} is not in the archive", file=file)
+            analysis["requirement"] = str(root / req)
     if not step_given:
         exp.step = _default_step(units)
     _check_experiment(exp, units, record, decimation, file)
@@ -561,6 +552,18 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
     if overrides:
         apply_overrides(sc, overrides)
     return sc
+
+
+def _json_element(master, tag: str, file: str) -> dict:
+    """The JSON object in ``<sada:TAG>`` of the master annotation ({} if absent)."""
+    el = master.find(f"sada:{tag}", NS)
+    try:
+        doc = json.loads(el.text) if el is not None and el.text else {}
+    except json.JSONDecodeError as exc:
+        raise InputError(f"annotation {ANNOTATION_TYPE}: {tag} is not JSON: {exc}", file=file) from None
+    if not isinstance(doc, dict):
+        raise InputError(f"annotation {ANNOTATION_TYPE}: {tag} must be a JSON object", file=file)
+    return doc
 
 
 def _default_step(units: dict[str, UnitSpec]) -> float:

@@ -294,9 +294,9 @@ def _bond_port(ports, unit: str, name: str, kind: str, line, file: Path) -> Port
     p = ports.get(unit, {}).get(name)
     want = "coil" if kind == "coils" else "shaft"
     if p is None or p.kind != want:
-        have = ", ".join(f"{n} ({q.kind})" for n, q in ports.get(unit, {}).items() if q.declared) or "none declared"
-        raise InputError(f"bond: unit {unit!r} has no {want} port {name!r} (its ports: {have}); declare its port "
-                         f"map [units.{unit}.ports.{name}]", file=str(file), line=line)
+        have = ", ".join(sorted(n for n, q in ports.get(unit, {}).items() if q.kind == want)) or "none"
+        raise InputError(f"bond: unit {unit!r} has no {want} port {name!r} (its {want} ports: {have}); declare its "
+                         f"port map [units.{unit}.ports.{name}]", file=str(file), line=line)
     return p
 
 
