@@ -14,8 +14,7 @@ from cosim.analysis.records import CHANNEL_UNITS
 from cosim.analysis.spectra import MASK_AXES, Requirement
 
 
-def pyplot():
-    """matplotlib.pyplot on the non-interactive Agg backend (figures are written to files)."""
+def _plt():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -24,14 +23,9 @@ def pyplot():
     return plt
 
 
-# The former private name, still imported by cosim/doe/core.py (being restructured): to be ported there
-# to ``pyplot``, then this alias goes.
-_plt = pyplot
-
-
 def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_dir: Path,
                  requirement: Requirement | None = None, title: str = "") -> list[Path]:
-    plt = pyplot()
+    plt = _plt()
     unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
     f_a, a, f_p, p = result["_spectra"]
     files = []
