@@ -248,6 +248,8 @@ def test_port_map_errors_name_the_line(all_fmus, tp_dir, tmp_path):
         "no torque": (lambda t: t.replace('torque = "reaction_torque"\n', "", 1), "needs its torque variable"),
         "bad factor": (lambda t: t.replace("factor = 57.29577951308232 }", "factor = 0 }", 1), "non-zero"),
         "unknown variable": (lambda t: t.replace('"speed_in"', '"speed_inn"'), "has no variable 'speed_inn'"),
+        "factor on speed": (lambda t: t.replace('speed = "speed_in"', 'speed = { variable = "speed_in", factor = 2 }'),
+                            "a factor is supported on the angle only"),
     }
     for what, (edit, needle) in cases.items():
         path = _rewritten(tmp_path, "breadboard_c_slip_ring.toml", edit)

@@ -182,7 +182,12 @@ def parse_port_maps(unit: str, table, file: Path, line_of) -> dict[str, Port]:
         variables = []
         for role in PORT_ROLES[kind]:
             if role in entries:
-                variables.append((role, _port_variable(entries[role], lambda m, r=role, q=pname: err(m, q, r))))
+                pv = _port_variable(entries[role], lambda m, r=role, q=pname: err(m, q, r))
+                # the energy ledger multiplies flow and effort as the units publish them: SI only
+                if pv.factor != 1.0 and role not in POSITION.values():
+                    raise err(f"a factor is supported on the angle only (the bond's energy needs its {role} "
+                              "in SI units)", pname, role)
+                variables.append((role, pv))
         ports[pname] = Port(unit, pname, kind, tuple(variables), line_of("units", unit, "ports", pname))
     return ports
 
@@ -277,9 +282,7 @@ def expand_bond(up: tuple[str, str], down: tuple[str, str], kind: str, ports: di
         name = bond_name(BOND_KIND[up_port.kind], up[0], down[0], up_port.name)
         for role in PORT_ROLES[up_port.kind]:
             a, b = up_port.get(role), down_port.get(role)
-            if a is None or b is None:
-                if role == EFFORT[up_port.kind] or role == FLOW[up_port.kind]:  # parse_port_maps requires them
-                    raise AssertionError(role)
+            if a is None or b is None:  # only the angle is optional (parse_port_maps requires the others)
                 continue  # a port without an angle: the bond carries speed and torque only
             if role == EFFORT[up_port.kind]:
                 back.append(connection(down[0], b.name, up[0], a.name, a.factor / b.factor, 0.0, line,
