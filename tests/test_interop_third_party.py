@@ -2,8 +2,9 @@
 
 - BrushSlipRing: a slip ring written in C against the FMI 2.0 headers that fmpy ships, compiled here
   with gcc into a real FMU with its own modelDescription; other variable names and angles in degrees,
-  swapped in for our SlipRing through the scenario's connections and linear transformations. Same
-  equations, same step: it reproduces the Python unit within 1e-9 relative.
+  swapped in for our SlipRing through its port map (docs/architecture.md section 3): the scenarios keep
+  every bond of the ones they derive from. Same equations, same step: it reproduces the Python unit
+  within 1e-9 relative.
 - DynamometerLoad: an FMI 3.0 co-simulation FMU (pythonfmu3) run through cosim.fmi.unit' FMI 3 path.
 """
 
