@@ -286,7 +286,10 @@ class System:
     def _bonds(self) -> list[Bond]:
         """The bonds of the connections; two units coupled through a port without one are refused."""
         bonds = []
-        for b in find_bonds(self.connections, self.ports):
+        # upstream first along the chain (the system's unit order), whatever the order of declaration;
+        # the sort is stable, so a unit's bonds keep the order of their connections (coil1, coil2)
+        pos = {n: i for i, n in enumerate(self.order)}
+        for b in sorted(find_bonds(self.connections, self.ports), key=lambda b: pos[b.up]):
             pos = b.position
             if pos is not None:
                 v = self.units[b.up].variables.get(pos)
