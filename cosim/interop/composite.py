@@ -39,6 +39,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from cosim.errors import CosimError, InputError
+from cosim.model.roles import role_of
 from cosim.model.scenario import ALGORITHMS, Scenario
 
 LOAD_OUTPUTS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
@@ -53,8 +54,9 @@ def _pythonfmu_sources(fmu: Path) -> tuple[str, dict[str, bytes], object]:
     """(unit module name, {file name: code} of its resources/*.py, model description)."""
     import zipfile
 
-    from fmpy import read_model_description
+    from cosim.fmi.description import read_description
 
+    md = read_description(fmu).md  # the archive checks come first: an FMU is untrusted input
     with zipfile.ZipFile(fmu) as zf:
         names = zf.namelist()
         if "resources/slavemodule.txt" not in names:
@@ -65,7 +67,7 @@ def _pythonfmu_sources(fmu: Path) -> tuple[str, dict[str, bytes], object]:
                  if n.startswith("resources/") and n.endswith(".py") and n.count("/") == 1}
     if f"{module}.py" not in files:
         raise InputError(f"FMU resources have no {module}.py", file=str(fmu))
-    return module, files, read_model_description(str(fmu), validate=False)
+    return module, files, md
 
 
 def composite_config(sc: Scenario) -> tuple[dict, dict[str, bytes]]:
@@ -105,7 +107,7 @@ def composite_config(sc: Scenario) -> tuple[dict, dict[str, bytes]]:
     if len(loads) != 1:
         raise InputError("export-fmu needs exactly one unit with the interface loads Fx, Fy, Fz, Tx, Ty, Tz "
                          f"(found {len(loads)})", file=str(sc.path))
-    sade = [n for n, u in system.units.items() if modules[n][1] == "Sade"
+    sade = [n for n, u in system.units.items() if role_of(u.description) == "sade"
             and "step_rate" in u.variables and "direction" in u.variables]
     if len(sade) != 1:
         raise InputError("export-fmu needs exactly one SADE unit (model Sade with step_rate and direction) for "

@@ -16,6 +16,9 @@ also carries the same values inline as the parameter set ``scenario`` (``ecos si
 order, rates, extrapolation, tolerances, recorded variables, analysis) go into the default
 experiment's annotation ``org.sada-cosim.engine.master``.
 
+SSP has no port or bond concept: the port maps and the bonds travel as JSON in ``<sada:Bonds>``
+of that annotation (docs/architecture.md section 3); the connections are ordinary SSP ones.
+
 Import (:func:`load_ssp`) reads any SSP 1.0 file with fmpy's reader (schema validation on),
 completes what that reader drops (linear transformations, the default experiment, connector
 kinds) from the XML, and returns a :class:`cosim.model.scenario.Scenario`.  Unsupported content
@@ -40,6 +43,7 @@ from pathlib import Path, PurePosixPath
 from lxml import etree
 
 from cosim.errors import InputError
+from cosim.model.ports import attach_bonds, bond_declarations, classify, declared_ports, parse_port_maps, unit_ports
 from cosim.model.scenario import ALGORITHMS, EXTRAPOLATIONS, Connection, Experiment, Scenario, UnitSpec, apply_overrides
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -225,6 +229,13 @@ def export_ssp(sc: Scenario, out: str | Path, shim: bool = True) -> Path:
     if analysis:
         a = etree.SubElement(master, _q("sada", "Analysis"), encoding="application/json")
         a.text = json.dumps(analysis, sort_keys=True)
+    # SSP has no port or bond concept: the port maps and the bonds travel in the annotation (the
+    # connections themselves are ordinary SSP connections, so other tools run the same system)
+    ports = sc.ports or {n: unit_ports(n, {}) for n in sc.units}
+    bonds = {"ports": declared_ports(ports), "bonds": bond_declarations(sc.connections, ports)}
+    if bonds["ports"] or bonds["bonds"]:
+        b = etree.SubElement(master, _q("sada", "Bonds"), encoding="application/json")
+        b.text = json.dumps(bonds, sort_keys=True)
 
     ssv = etree.Element(_q("ssv", "ParameterSet"), nsmap={"ssv": SSV_NS}, version="1.0", name=PARAMETER_SET)
     params = etree.SubElement(ssv, _q("ssv", "Parameters"))
@@ -476,6 +487,7 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
     decimation = 1
     analysis: dict = {}
     de = xml.find("ssd:DefaultExperiment", NS)
+    bonds_doc: dict = {}  # port maps and bonds (our annotation); without it: the naming convention
     master = None
     step_given = False
     if de is not None:
@@ -509,17 +521,13 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
             decimation = int(rec.get("decimation", "1"))
             if rec.get("all", "true") == "false":
                 record = [v.get("name") for v in rec.findall("sada:Variable", NS)]
-        an = master.find("sada:Analysis", NS)
-        if an is not None and an.text:
-            try:
-                analysis = json.loads(an.text)
-            except json.JSONDecodeError as exc:
-                raise InputError(f"annotation {ANNOTATION_TYPE}: analysis is not JSON: {exc}", file=file) from None
-            if analysis.get("requirement"):
-                req = PurePosixPath(analysis["requirement"]).as_posix()
-                if req not in names_in_zip:
-                    raise InputError(f"analysis.requirement {req!r} is not in the archive", file=file)
-                analysis["requirement"] = str(root / req)
+        bonds_doc = _json_element(master, "Bonds", file)
+        analysis = _json_element(master, "Analysis", file)
+        if analysis.get("requirement"):
+            req = PurePosixPath(analysis["requirement"]).as_posix()
+            if req not in names_in_zip:
+                raise InputError(f"analysis.requirement {req!r} is not in the archive", file=file)
+            analysis["requirement"] = str(root / req)
     if not step_given:
         exp.step = _default_step(units)
     _check_experiment(exp, units, record, decimation, file)
@@ -533,21 +541,40 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
            "record": {"variables": record, "decimation": decimation} if record is not None
            else {"decimation": decimation},
            "analysis": analysis}
-    sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, "")
+    maps = bonds_doc.get("ports") or {}
+    for n in maps:
+        if n not in units:
+            raise InputError(f"annotation {ANNOTATION_TYPE}: port map of unknown component {n!r}", file=file)
+        raw["units"][n]["ports"] = maps[n]
+    ports = {n: unit_ports(n, parse_port_maps(n, maps.get(n, {}), path, lambda *k: None)) for n in units}
+    conns = attach_bonds([classify(c, ports) for c in conns], ports, list(bonds_doc.get("bonds") or []), file)
+    sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, "", ports)
     if overrides:
         apply_overrides(sc, overrides)
     return sc
 
 
+def _json_element(master, tag: str, file: str) -> dict:
+    """The JSON object in ``<sada:TAG>`` of the master annotation ({} if absent)."""
+    el = master.find(f"sada:{tag}", NS)
+    try:
+        doc = json.loads(el.text) if el is not None and el.text else {}
+    except json.JSONDecodeError as exc:
+        raise InputError(f"annotation {ANNOTATION_TYPE}: {tag} is not JSON: {exc}", file=file) from None
+    if not isinstance(doc, dict):
+        raise InputError(f"annotation {ANNOTATION_TYPE}: {tag} must be a JSON object", file=file)
+    return doc
+
+
 def _default_step(units: dict[str, UnitSpec]) -> float:
     """No master annotation: the smallest default step of the FMUs, else 1e-4 s."""
-    from fmpy import read_model_description
+    from cosim.fmi.description import read_description
 
     steps = []
     for spec in units.values():
         try:
-            md = read_model_description(str(spec.fmu), validate=False)
-        except Exception:
+            md = read_description(spec.fmu).md
+        except InputError:  # refused here, it is refused with its reason when the system is built
             continue
         de = md.defaultExperiment
         if de is not None and de.stepSize:

@@ -31,24 +31,23 @@ only the fast hub mode (output body on the flexspline, ``tau = 2 J_o / c_s``) is
 
 from __future__ import annotations
 
-import functools
 import math
 from pathlib import Path
 
 from cosim.errors import InputError
+from cosim.model.ports import Direction, Kind
 
 INITIAL_STATES = ("rest", "steady")
 SETTLE_TIME_CONSTANTS = 3.0  # settle = 3 tau: a start transient down to exp(-3) = 5 %
 
 
-@functools.lru_cache(maxsize=64)
-def _variables(fmu: Path, mtime: float) -> frozenset[str] | None:
+def _variables(fmu: Path) -> frozenset[str] | None:
     """Names of the variables an FMU declares (None if it cannot be read: the run will say why)."""
-    try:
-        from fmpy import read_model_description
+    from cosim.fmi.description import read_description
 
-        return frozenset(v.name for v in read_model_description(str(fmu)).modelVariables)
-    except Exception:
+    try:
+        return frozenset(v.name for v in read_description(fmu).md.modelVariables)
+    except Exception:  # noqa: BLE001 - an unreadable FMU is refused with its reason when the run loads it
         return None
 
 
@@ -56,7 +55,7 @@ def _set(sc, unit: str, name: str, value) -> None:
     """Set a derived parameter on a unit that declares it; a foreign unit without a steady start
     (e.g. third_party/slip_ring_c) keeps its own start."""
     fmu = Path(sc.units[unit].fmu)
-    names = _variables(fmu, fmu.stat().st_mtime) if fmu.is_file() else None
+    names = _variables(fmu) if fmu.is_file() else None
     if names is None or name in names:
         sc.units[unit].parameters[name] = value
 
@@ -73,12 +72,15 @@ def apply_initial_state(sc) -> None:
     """Write the steady-start parameters into ``sc.units[...].parameters`` (no-op for a rest start)."""
     if getattr(sc.experiment, "initial_state", "rest") != "steady":
         return
-    drives = [(c.src_unit, c.dst_unit) for c in sc.connections if c.src_var == "coil1_v" and c.dst_var == "coil1_v"]
+    # the chain from the declared ports (cosim.model.ports): coil voltages from the SADE to the
+    # motor, shaft motion from each unit to the next
+    drives = list(dict.fromkeys((c.src_unit, c.dst_unit) for c in sc.connections
+                                if c.kind == Kind.VOLTAGE and c.direction == Direction.FORWARD))
     if not drives:
         raise InputError("experiment.initial_state = \"steady\" needs a coils bond from a SADE to a motor",
                          file=str(sc.path))
     shafts = {c.src_unit: c.dst_unit for c in sc.connections
-              if c.src_var == "shaft_out_w" and c.dst_var == "shaft_in_w"}
+              if c.kind == Kind.MOTION and c.direction == Direction.FORWARD}
     for sade, motor in drives:
         f = float(_need(sc, sade, "step_rate")) * float(sc.units[sade].parameters.get("direction", 1))
         m = sc.units[motor].parameters

@@ -5,17 +5,16 @@ from __future__ import annotations
 
 from cosim.engine.algorithms.schedule import ScheduledAlgorithm
 from cosim.engine.steploop import OP_GET, OP_SET, OP_STEP
+from cosim.model.ports import Direction
 
 
 def _is_backward(connection) -> bool:
-    """Whether a connection carries a generalized force back upstream, as the input-time
-    reference sees it.
-
-    Today recognised by name: a torque input ``..._tau`` (docs/architecture.md section 3).  The
-    coil current ``coilN_i`` is *not* recognised here (the SADE's current inputs count as forward,
-    so the SADE, whose motor steps after it, keeps reference 0); the declared port that replaces
-    this must keep that answer or the results change."""
-    return connection.dst_var.endswith("_tau")
+    """Whether a connection carries a generalized force (torque, coil current) back upstream, by its
+    declared direction (cosim.model.ports.Direction).  Backward inputs come from units that step
+    later, so they are not sources of the input-time reference.  (Before the ports were declared
+    the coil currents counted as forward sources; the SADE, the only unit reading them, has its
+    reference 0 either way: its one source, the motor, steps after it.)"""
+    return connection.direction == Direction.BACKWARD
 
 
 class GaussSeidel(ScheduledAlgorithm):

@@ -36,11 +36,9 @@ def bond_energies(has_pos, eff_held, pos0, pos1, flow, down_flow, eff0, eff1, h:
 def _position_variable(bond) -> str | None:
     """The upstream unit's angle output of a mechanical bond (``unit.variable``), or None.
 
-    Today recognised by name: the flow ``shaft_out_w`` has the angle ``shaft_out_phi`` beside it
-    (docs/architecture.md section 3).  The one place to replace by the bond's declared port."""
-    if bond.kind != "mechanical":
-        return None
-    return f"{bond.up}.{bond.up_flow[:-2]}_phi"
+    The bond's declared position port (cosim.model.ports.Bond.position; docs/architecture.md
+    section 3): None for electrical bonds and for a port without an angle in rad."""
+    return f"{bond.up}.{bond.position}" if bond.position is not None else None
 
 
 class BondMonitor:
