@@ -23,8 +23,8 @@ W_CMD = 0.5 * math.pi * 2.8 / 50 / 160  # rad/s at the output: (pi/2) f_m / Nr /
 T_ELECTRICAL = 4.0 / 2.8  # s: one electrical period holds whole periods of every drive line
 
 
-def test_loader_derives_steady_parameters_after_overrides():
-    sc = load_scenario(FLIGHT, DOE_POINT)
+def test_loader_derives_steady_parameters_after_overrides(all_fmus):
+    sc = load_with_fmus(FLIGHT, all_fmus, DOE_POINT)
     assert sc.experiment.initial_state == "steady"  # the flight default
     u = {n: s.parameters for n, s in sc.units.items()}
     assert u["sade"]["initial_state"] == "steady" and u["sade"]["coil_resistance"] == 30.0
@@ -143,3 +143,15 @@ def test_strongest_low_band_line_is_stationary(steady_run):
         band = (f > 0) & (f < 5.0)
         peaks.append(float(np.max(a[band])))
     assert peaks[0] == pytest.approx(peaks[1], rel=0.05)
+
+
+def test_derived_parameters_follow_the_scenario_and_never_replace_the_users(all_fmus):
+    from cosim.model.scenario import apply_overrides
+
+    sc = load_with_fmus(FLIGHT, all_fmus)
+    assert sc.units["motor"].parameters["steady_speed"] > 0
+    apply_overrides(sc, {"experiment.initial_state": "rest"})  # a DoE factor on the start
+    assert not any(n in s.parameters for s in sc.units.values() for n in ("steady_speed", "initial_state"))
+    user = load_with_fmus(FLIGHT, all_fmus, {"sade.coil_resistance": 31.5})
+    assert user.units["sade"].parameters["coil_resistance"] == 31.5  # the user's value, not R(T)
+    assert user.units["sade"].parameters["initial_state"] == "steady"

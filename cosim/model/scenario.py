@@ -111,6 +111,7 @@ class Scenario:
     raw: dict
     text: str
     ports: dict[str, dict[str, Port]] = field(default_factory=dict)  # unit -> port name -> Port
+    derived: set[tuple[str, str]] = field(default_factory=set)  # (unit, parameter) set by the steady start
 
     def line_of(self, *keys: str) -> int | None:
         return find_line(self.text, *keys)
@@ -567,3 +568,4 @@ def use_fmu_dir(sc: Scenario, fmu_dir: Path) -> None:
         candidate = fmu_dir / spec.fmu.name
         if candidate.is_file():
             spec.fmu = candidate.resolve()
+    apply_initial_state(sc)  # the derived parameters depend on what the new FMUs declare

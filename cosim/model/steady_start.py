@@ -54,10 +54,13 @@ def _variables(fmu: Path) -> frozenset[str] | None:
 def _set(sc, unit: str, name: str, value) -> None:
     """Set a derived parameter on a unit that declares it; a foreign unit without a steady start
     (e.g. third_party/slip_ring_c) keeps its own start."""
+    if name in sc.units[unit].parameters:  # set by the scenario or an override: the user's value stays
+        return
     fmu = Path(sc.units[unit].fmu)
     names = _variables(fmu) if fmu.is_file() else None
     if names is None or name in names:
         sc.units[unit].parameters[name] = value
+        sc.derived.add((unit, name))
 
 
 def _need(sc, unit: str, name: str):
@@ -69,7 +72,13 @@ def _need(sc, unit: str, name: str):
 
 
 def apply_initial_state(sc) -> None:
-    """Write the steady-start parameters into ``sc.units[...].parameters`` (no-op for a rest start)."""
+    """Write the steady-start parameters into ``sc.units[...].parameters`` (none for a rest start).
+
+    Called after every change of the scenario (overrides, another FMU folder): the parameters an
+    earlier call derived are removed first, so they always follow the scenario as it is now."""
+    for unit, name in sc.derived:
+        sc.units[unit].parameters.pop(name, None)
+    sc.derived.clear()
     if getattr(sc.experiment, "initial_state", "rest") != "steady":
         return
     # the chain from the declared ports (cosim.model.ports): coil voltages from the SADE to the
