@@ -18,8 +18,9 @@ from cosim.engine.algorithms.jacobi import Jacobi
 from cosim.engine.algorithms.schedule import Schedule
 from cosim.engine.execution import Execution
 from cosim.engine.observers.bond_monitor import _position_variable
+from cosim.model.ports import Bond, Direction
 from cosim.model.scenario import ALGORITHMS
-from cosim.model.system import Bond, System
+from cosim.model.system import System
 
 ENGINE = ROOT / "cosim" / "engine"
 S, T, G = steploop.OP_SET, steploop.OP_STEP, steploop.OP_GET
@@ -58,23 +59,27 @@ def test_the_composite_slave_runs_the_same_operation_codes_and_imports_no_cosim(
     assert not [m for m in imported if m and m.startswith("cosim")]
 
 
-def test_suffix_conventions_live_in_one_function_each():
-    shaft = Bond("b", "mechanical", "hd", "ring", "shaft_out_w", "shaft_in_w", "shaft_in_tau", "shaft_out_tau")
+def test_the_engine_reads_declared_ports_not_names():
+    # the bond's declared position port and the connection's declared direction (cosim.model.ports)
+    shaft = Bond("b", "mechanical", "hd", "ring", "shaft_out_w", "shaft_in_w", "shaft_in_tau", "shaft_out_tau",
+                 position="shaft_out_phi")
+    foreign = Bond("f", "mechanical", "hd", "ring", "shaft_out_w", "speed_in", "reaction_torque", "shaft_out_tau",
+                   position="angle_deg_out")  # any name: the port map says which variable is the angle
+    no_angle = Bond("n", "mechanical", "hd", "ring", "shaft_out_w", "shaft_in_w", "shaft_in_tau", "shaft_out_tau")
     coils = Bond("c", "electrical", "sade", "motor", "coil1_v", "coil1_v", "coil1_i", "coil1_i")
     assert _position_variable(shaft) == "hd.shaft_out_phi"
-    assert _position_variable(coils) is None
+    assert _position_variable(foreign) == "hd.angle_deg_out"
+    assert _position_variable(no_angle) is None and _position_variable(coils) is None
 
     class C:
-        def __init__(self, dst_var):
-            self.dst_var = dst_var
+        def __init__(self, direction):
+            self.direction = direction
 
-    assert _is_backward(C("shaft_out_tau")) and not _is_backward(C("shaft_in_w"))
-    assert not _is_backward(C("coil1_i"))  # today's rule: the SADE's current inputs count as forward
-    # the suffix rules appear nowhere else in the engine
+    assert _is_backward(C(Direction.BACKWARD)) and not _is_backward(C(Direction.FORWARD))
+    # no name-suffix rule is left in the engine
     for path in ENGINE.rglob("*.py"):
         text = path.read_text()
-        uses = len(re.findall(r"endswith\(\"_tau\"\)|_phi\"", text))
-        assert uses == (1 if path.name in ("gauss_seidel.py", "bond_monitor.py") else 0), path
+        assert not re.findall(r"endswith\(\"_(tau|phi|w|v|i)\"\)|_phi\"", text), path
 
 
 class _Watch:

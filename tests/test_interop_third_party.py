@@ -137,7 +137,7 @@ def _bond_names(sc) -> list[str]:
 @pytest.mark.parametrize("ours,theirs", [("breadboard.toml", "breadboard_c_slip_ring.toml"),
                                          ("septa24_flight_microstep.toml", "flight_microstep_c_slip_ring.toml")])
 def test_c_slip_ring_keeps_every_bond_of_its_scenario(all_fmus, tp_dir, ours, theirs):
-    ov = {"experiment.stop": 0.01}
+    ov = {"experiment.stop": 0.01, "experiment.initial_state": "rest"}  # the C unit has no steady start
     a, b = load_with_fmus(ours, all_fmus, ov), third_party_scenario(theirs, all_fmus, tp_dir, ov)
     assert _bond_names(b) == _bond_names(a) and "hd-slip_ring" in _bond_names(a)
     ra, rb = run_scenario(a, progress=False), run_scenario(b, progress=False)

@@ -86,13 +86,15 @@ def _tz(res):
 
 @pytest.fixture(scope="module")
 def flight_runs(all_fmus):
-    """Flight scenario (0.2 s) with Jacobi and Gauss-Seidel at H and H/2."""
+    """Flight scenario (0.2 s) with Jacobi and Gauss-Seidel at H and H/2, from rest (the coupling
+    error from a defined state; a steady start places the rotor and the flexspline at the first
+    step, a jump that neither algorithm's step error describes)."""
     out = {}
     for alg in ("jacobi", "gauss-seidel"):
         for step, dec in ((1e-4, 1), (5e-5, 2)):
             sc = load_with_fmus("septa24_flight_microstep.toml", all_fmus,
                                 {"experiment.stop": 0.2, "experiment.algorithm": alg,
-                                 "experiment.step": step})
+                                 "experiment.step": step, "experiment.initial_state": "rest"})
             out[(alg, step)] = run_scenario(sc, decimation=dec, progress=False)
     return out
 
@@ -159,7 +161,8 @@ def test_ecco_adapts_and_conserves_energy_better(tmp_path, all_fmus):
 def test_multirate_and_linear_extrapolation_run_and_converge(tmp_path, all_fmus):
     # The solar array steps every 4 macro steps; with linear extrapolation of its inputs the
     # result stays close to the single-rate run (first-order coupling error of 4 H).
-    base = {"experiment.stop": 0.3, "experiment.algorithm": "jacobi", "solar_array.initial_modal_deflection": 1e-4}
+    base = {"experiment.stop": 0.3, "experiment.algorithm": "jacobi", "solar_array.initial_modal_deflection": 1e-4,
+            "experiment.initial_state": "rest"}
     ref = run_scenario(load_with_fmus("septa24_flight_microstep.toml", all_fmus, base), progress=False)
     sc = load_with_fmus("septa24_flight_microstep.toml", all_fmus,
                         {**base, "experiment.extrapolation": "linear"})
