@@ -1,8 +1,9 @@
 """SADA micro-vibration co-simulation platform.
 
-Layers (docs/architecture.md section 2): :mod:`cosim.fmi.unit` (FMU wrappers), :mod:`cosim.model.system`
-(graph and checks), :mod:`cosim.engine.master` (execution and algorithms), :mod:`cosim.analysis.results`,
-:mod:`cosim.analysis.spectra` (micro-vibration post-processing), :mod:`cosim.cli`.
+Layers (docs/architecture.md section 2): :mod:`cosim.fmi` (FMU archives, descriptions, units),
+:mod:`cosim.model` (scenario, ports and bonds, system), :mod:`cosim.engine` (execution, algorithms,
+observers), :mod:`cosim.analysis` (results, spectra, verdicts, figures), clients :mod:`cosim.doe`,
+:mod:`cosim.correlation`, :mod:`cosim.testbench`, :mod:`cosim.interop`, and :mod:`cosim.cli`.
 """
 
 __version__ = "0.1.0"
