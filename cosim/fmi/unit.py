@@ -16,6 +16,7 @@ import ctypes
 import itertools
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,11 +109,18 @@ def _raw(fn, keep_gil: bool = False):
 
 
 class Unit:
-    """One co-simulation FMU instance (FMI 2.0 or 3.0)."""
+    """One co-simulation FMU instance (FMI 2.0 or 3.0).
 
-    def __init__(self, name: str, fmu: Path):
+    ``extract``: the checked extraction of the archive at :meth:`instantiate` (``Path -> folder``,
+    default :func:`cosim.fmi.archive.safe_extract`); a caller that runs many units of the same
+    archives may pass a cache (``cosim.doe.worker_env.ExtractionCache``) or set the attribute before
+    the unit is instantiated.
+    """
+
+    def __init__(self, name: str, fmu: Path, extract: Callable[[Path], Path] | None = None):
         self.name = name
         self.path = Path(fmu)
+        self.extract = extract if extract is not None else safe_extract
         self._dir: Path | None = None
         self._fmu = None
         self.python_slave = False  # a pythonfmu FMU (its binary runs a Python slave in this process)
@@ -190,7 +198,7 @@ class Unit:
 
         global _FMI2_LOGGER
 
-        self._dir = safe_extract(self.path)
+        self._dir = self.extract(self.path)
         ident = self.md.coSimulation.modelIdentifier
         # pythonfmu passes even its error messages to the logger only with loggingOn
         pythonfmu = "pythonfmu" in (self.md.generationTool or "").lower()
