@@ -9,7 +9,7 @@ each, so the default (16 runs of 1.5 s, about 1.4 s of wall time per run on this
 enough that the per-sweep start-up is not the whole story, and short enough to repeat.  ``--short``
 adds the figure for the historical 8 runs of 0.5 s, where the start-up weighs most.
 
-Each repetition runs the full ``cosim.doe.core.run_doe`` (plan, pool start-up, runs, writing every run,
+Each repetition runs the full ``cosim.doe.run_doe`` (plan, pool start-up, runs, writing every run,
 summary, sensitivity; no figures) on 1 and on 2 workers, alternating which goes first; the table
 gives medians.  ``run`` is the median wall time of one run inside its worker (status.json), and
 ``overhead`` the sweep's wall time minus the sum of its runs' times divided by the number of
@@ -56,7 +56,7 @@ def _doe_file(folder: Path, runs: int) -> Path:
 
 
 def _sweep(doe: Path, folder: Path, workers: int, stop: float) -> dict:
-    from cosim.doe.core import run_doe
+    from cosim.doe import run_doe
 
     out = folder / f"w{workers}"
     t0 = time.perf_counter()

@@ -1,4 +1,5 @@
-"""Command line: ``cosim run | analyze`` (docs/architecture.md section 6).
+"""Command line: ``cosim run | analyze | correlate | doe | export-ssp | export-fmu`` (docs/architecture.md
+section 6): parses the arguments, calls the library and prints; no library module imports it.
 
 Bad input exits with status 2 and one line ``error: ...`` naming the file, line, unit or
 variable; a unit failure at run time writes what was recorded and exits with status 1;
@@ -39,10 +40,8 @@ def _parse_set(items: list[str]) -> dict[str, object]:
 
 
 def cmd_run(args) -> int:
-    from cosim.analysis.report import analysis_settings, load_channels_of, write_analysis
-    from cosim.analysis.results import write_results
-    from cosim.engine.master import run_scenario
     from cosim.model.scenario import load_scenario
+    from cosim.pipeline import run_to_folder
 
     overrides = _parse_set(args.set)
     if args.stop is not None:
@@ -61,20 +60,9 @@ def cmd_run(args) -> int:
     if args.fmu_dir:
         use_fmu_dir(sc, Path(args.fmu_dir))
     out = Path(args.output)
-    result = run_scenario(sc, progress=not args.no_progress and sc.experiment.progress)
-    meta = write_results(result, sc, out)
-    report = {"run": meta}
-    channels = load_channels_of(result.columns, result.data, None)
-    if channels and len(result.time) >= 16 and not args.no_analysis:
-        bands, requirement, settle, wanted = analysis_settings(sc.analysis, sc.path.parent)
-        if wanted:
-            channels = load_channels_of(result.columns, result.data, wanted)
-        settle = min(settle, 0.5 * float(result.time[-1] - result.time[0]))
-        report = write_analysis(result.time, channels, out, bands, requirement, settle,
-                                figures=not args.no_figures, title=sc.path.stem, name="report.json",
-                                extra={"run": meta})
-    else:
-        (out / "report.json").write_text(json.dumps(report, indent=2))
+    done = run_to_folder(sc, out, analysis=not args.no_analysis, figures=not args.no_figures,
+                         progress=not args.no_progress and sc.experiment.progress)
+    result, report = done.result, done.report
     print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall, "
           f"{(result.time[-1] - result.time[0]) / max(result.wall_time, 1e-9):.2f} x real time -> {out}")
     for ch, r in report.get("analysis", {}).items():
@@ -155,14 +143,15 @@ def cmd_correlate(args) -> int:
 
 
 def cmd_doe(args) -> int:
-    from cosim.doe.core import run_doe
+    from cosim.doe import DoeOptions, run_doe
 
     overrides = _parse_set(args.set)
     if args.stop is not None:
         overrides["experiment.stop"] = args.stop
-    res = run_doe(args.doe, args.output, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                  retry_failed=args.retry_failed, progress=not args.no_progress, figures=not args.no_figures,
-                  fmu_dir=args.fmu_dir, overrides=overrides, timeout=args.timeout)
+    options = DoeOptions(workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                         retry_failed=args.retry_failed, progress=not args.no_progress, figures=not args.no_figures,
+                         fmu_dir=args.fmu_dir, overrides=overrides, timeout=args.timeout)
+    res = run_doe(args.doe, args.output, options)
     print(f"{Path(args.doe).name}: {res.n_runs} runs ({len(res.ran)} ran, {len(res.skipped)} done before), "
           f"{res.ok} ok, {res.failed} failed, {res.wall_time:.1f} s wall -> {res.out_dir}")
     for ch, bands in res.sensitivity.get("channels", {}).items():

@@ -1,4 +1,4 @@
-"""Designs of experiments (cosim.doe.core): designs, the paper's findings on short runs, resume, crashes,
+"""Designs of experiments (cosim.doe): designs, the paper's findings on short runs, resume, crashes,
 dask vs process pool, the ``cosim doe`` command."""
 
 from __future__ import annotations
@@ -6,23 +6,28 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import re
 import shutil
+import signal
 import tempfile
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import ROOT
 
-from cosim.doe.core import (
-    _rank,
+from cosim.doe import (
+    DoeOptions,
     build_design,
     datasheet_spreads,
+    execute_run,
     load_doe,
     monte_carlo_draws,
     plan_doe,
+    rank,
     run_doe,
 )
 from cosim.errors import InputError
@@ -188,7 +193,7 @@ def test_sensitivity_ranks_the_parameter_that_matters():
     rng = np.random.default_rng(0)
     a, b, c = rng.random(30), rng.random(30), rng.random(30)
     y = 2.0 * a + 0.2 * b + 0.01 * rng.standard_normal(30)
-    res = _rank({"x.b": b, "x.a": a, "x.c": c}, y)
+    res = rank({"x.b": b, "x.a": a, "x.c": c}, y)
     assert [r["parameter"] for r in res["ranking"]][:2] == ["x.a", "x.b"]
     assert res["r2"] > 0.99
     assert res["ranking"][0]["src"] > 0.9
@@ -341,7 +346,27 @@ def test_resume_runs_only_what_is_missing(small_sweep, tmp_path, all_fmus):
         run_doe(changed, out, resume=True, progress=False, figures=False, fmu_dir=all_fmus)
 
 
-def test_crashed_worker_and_failing_unit_do_not_lose_the_sweep(tmp_path, all_fmus, monkeypatch):
+def segfault_on_inductance_0021(task: dict, env) -> dict:
+    """Task function of a sweep: the worker of the run with ``motor.inductance = 0.021`` dies by
+    SIGSEGV (what a native crash in a unit does), the others run as usual."""
+    if task["values"].get("motor.inductance") == 0.021:
+        os.kill(os.getpid(), signal.SIGSEGV)
+    return execute_run(task, env)
+
+
+def hang_on_2_segfault_on_8_microsteps(task: dict, env) -> dict:
+    """Task function of a sweep: the run with 2 microsteps hangs, the one with 8 kills its worker
+    by SIGSEGV after its FMUs were extracted and it ran."""
+    steps = task["values"].get("sade.microsteps")
+    if steps == 2:
+        time.sleep(3600)
+    result = execute_run(task, env)
+    if steps == 8:
+        os.kill(os.getpid(), signal.SIGSEGV)
+    return result
+
+
+def test_crashed_worker_and_failing_unit_do_not_lose_the_sweep(tmp_path, all_fmus):
     doe = write_doe(tmp_path, """
         scenario = "@SCEN@/motor_fixed_load_microstep.toml"
         design = "full_factorial"
@@ -355,15 +380,14 @@ def test_crashed_worker_and_failing_unit_do_not_lose_the_sweep(tmp_path, all_fmu
         settle_time = 0.02
     """)
     out = tmp_path / "crash"
-    monkeypatch.setenv("COSIM_DOE_TEST_CRASH", "1:segv")  # run 1 segfaults in its worker
-    res = run_doe(doe, out, workers=2, progress=False, figures=False, fmu_dir=all_fmus)
+    res = run_doe(doe, out, DoeOptions(workers=2, progress=False, figures=False, fmu_dir=all_fmus,
+                                       run=segfault_on_inductance_0021))
     rows = read_summary(out)
     assert [r["status"] for r in rows] == ["ok", "failed", "failed", "ok"], [(r["status"], r["error"]) for r in rows]
     assert "SIGSEGV" in rows[1]["error"]
     assert "unit 'motor'" in rows[2]["error"]  # inductance < 0: the unit refuses to initialise
     assert res.ok == 2 and res.failed == 2
-    # --resume skips failed runs; --retry-failed runs them again
-    monkeypatch.delenv("COSIM_DOE_TEST_CRASH")
+    # --resume skips failed runs; --retry-failed runs them again (with the normal task)
     res = run_doe(doe, out, workers=2, resume=True, progress=False, figures=False, fmu_dir=all_fmus)
     assert res.ran == []
     res = run_doe(doe, out, workers=2, resume=True, retry_failed=True, progress=False, figures=False,
@@ -380,17 +404,17 @@ def test_timed_out_and_crashed_runs_leave_nothing_behind(tmp_path, all_fmus, mon
     monkeypatch.setenv("TMPDIR", str(tmp))  # the workers' temporary folders
     monkeypatch.setattr(tempfile, "tempdir", str(tmp))  # and the parent's
     doe = write_doe(tmp_path, SMALL.replace("[1, 8, 64]", "[1, 2, 4, 8, 16]"))
-    monkeypatch.setenv("COSIM_DOE_TEST_CRASH", "1:hang,3:segv")
-    res = run_doe(doe, tmp_path / "out", workers=2, timeout=6.0, progress=False, figures=False, fmu_dir=all_fmus)
+    res = run_doe(doe, tmp_path / "out", workers=2, timeout=6.0, progress=False, figures=False, fmu_dir=all_fmus,
+                  run=hang_on_2_segfault_on_8_microsteps)
     rows = read_summary(tmp_path / "out")
-    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed", "ok"]
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed", "ok"], [(r["status"], r["error"]) for r in rows]
     assert "timed out after 6 s" in rows[1]["error"] and "SIGSEGV" in rows[3]["error"]
     assert res.ok == 3 and res.ran == [0, 1, 2, 3, 4]
     assert list(tmp.iterdir()) == []
 
 
 def test_worker_extraction_cache_gives_every_run_a_fresh_copy(tmp_path, build_fmu):
-    from cosim.doe.core import _ExtractionCache
+    from cosim.doe.worker_env import ExtractionCache
     from cosim.fmi import archive as fmu_archive
 
     calls = []
@@ -405,7 +429,7 @@ def test_worker_extraction_cache_gives_every_run_a_fresh_copy(tmp_path, build_fm
 
     fmu = tmp_path / "unit.fmu"
     shutil.copy(build_fmu("SlipRing"), fmu)
-    cache = _ExtractionCache(tmp_path / "cache", extract)
+    cache = ExtractionCache(tmp_path / "cache", extract)
     a, b = cache(fmu), cache(fmu)
     assert len(calls) == 1 and a != b  # checked and extracted once, one folder per run
     ref = fmu_archive.safe_extract(fmu)

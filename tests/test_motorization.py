@@ -15,7 +15,7 @@ from cosim.analysis.motorization import (
     evaluate,
     required_torque,
 )
-from cosim.doe.core import datasheet_spreads
+from cosim.doe import datasheet_spreads
 from cosim.errors import InputError
 
 

@@ -1,0 +1,172 @@
+"""A sweep's files: run folders (:func:`write_run`, :func:`read_run`), ``summary.csv`` and JSON files
+(docs/doe.md section 4).
+
+Every file is written through a temporary name and an atomic rename; a run folder's
+``status.json`` is written last, so a folder without it is not done and a resume runs it again.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cosim.doe.plan import DoePlan
+
+
+def run_dir(out: Path, run_id: int) -> Path:
+    """``OUT/runs/NNNN``."""
+    return out / "runs" / f"{run_id:04d}"
+
+
+def json_default(o):
+    """JSON of numpy scalars and arrays and of paths."""
+    if isinstance(o, np.floating | np.integer):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))
+
+
+def write_json(path: Path, data) -> None:
+    """``data`` as indented JSON at ``path`` (atomic)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=json_default))
+    os.replace(tmp, path)
+
+
+def write_run(out: Path, res: dict) -> None:
+    """One run's folder; ``status.json`` is written last (a folder without it is not done)."""
+    d = run_dir(out, res["run_id"])
+    d.mkdir(parents=True, exist_ok=True)
+    st = d / "status.json"
+    if st.exists():
+        st.unlink()
+    rep = res.get("report") or {}
+    write_json(d / "params.json", {"run": res["run_id"], "parameters": rep.get("parameters", {})})
+    write_json(d / "report.json", rep)
+    if res.get("spectra"):
+        arrays = {}
+        for ch, (f, a) in res["spectra"].items():
+            arrays[f"{ch}_freq_hz"] = f
+            arrays[f"{ch}_amplitude"] = a
+        tmp = d / "spectra.tmp.npz"
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, d / "spectra.npz")
+    write_json(st, {"run": res["run_id"], "status": res["status"], "error": res.get("error"),
+                     "wall_time_s": res.get("wall_time_s"), "worker": res.get("worker"),
+                     "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+
+def read_run(out: Path, run_id: int) -> dict | None:
+    """A finished run's status and report (None when it is not done)."""
+    d = run_dir(out, run_id)
+    try:
+        status = json.loads((d / "status.json").read_text())
+        report = json.loads((d / "report.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return {"run_id": run_id, "status": status.get("status"), "error": status.get("error"), "report": report,
+            "wall_time_s": status.get("wall_time_s")}
+
+
+def band_label(lo: float, hi: float) -> str:
+    """``"10-100Hz"`` (column and figure names; Hz)."""
+    return f"{lo:g}-{hi:g}Hz"
+
+
+def _channels_of(results: list[dict], wanted) -> list[str]:
+    from cosim.analysis.records import LOAD_CHANNELS
+
+    seen = []
+    for r in results:
+        for ch in ((r.get("report") or {}).get("analysis") or {}):
+            if ch != "meta" and ch not in seen:
+                seen.append(ch)
+    if wanted:
+        order = [w if w in seen else w.rsplit(".", 1)[-1] for w in wanted]
+        return [c for c in order if c in seen]
+    return sorted(seen, key=lambda c: (LOAD_CHANNELS.index(c) if c in LOAD_CHANNELS else 99, c))
+
+
+def layout(plan: DoePlan, results: dict[int, dict]) -> tuple[list, object, list[str]]:
+    """Bands, requirement and channels of the summary (channels: those the finished runs analysed)."""
+    bands, requirement, _, wanted = plan.settings()
+    return bands, requirement, _channels_of([results[i] for i in sorted(results)], wanted)
+
+
+def summary_rows(plan: DoePlan, results: dict[int, dict]) -> tuple[list[str], list[dict]]:
+    """Columns and rows (sorted by run id) of ``summary.csv``."""
+    bands, requirement, channels = layout(plan, results)
+    done = [results[i] for i in sorted(results)]
+    cols = ["run", "status"] + list(plan.varying)
+    for ch in channels:
+        cols.append(f"{ch}_rms")
+        for lo, hi in bands:
+            cols += [f"{ch}_{band_label(lo, hi)}_peak", f"{ch}_{band_label(lo, hi)}_rms"]
+        if requirement is not None:
+            cols += [f"{ch}_pass", f"{ch}_worst_margin_db"]
+    mot = plan.spec.motorization is not None
+    if mot:
+        cols += ["available_torque_Nm", "required_torque_Nm", "motorization_factor", "torque_margin",
+                 "motorization_pass"]
+    cols.append("error")
+    rows = []
+    for r in done:
+        rep = r.get("report") or {}
+        row = {"run": f"{r['run_id']:04d}", "status": r["status"]}
+        params = rep.get("parameters") or plan.runs[r["run_id"]]
+        for p in plan.varying:
+            row[p] = params.get(p, "")
+        ana = rep.get("analysis") or {}
+        for ch in channels:
+            c = ana.get(ch)
+            if not c:
+                continue
+            row[f"{ch}_rms"] = c.get("rms")
+            for b in c.get("bands", []):
+                lab = band_label(b["f_lo"], b["f_hi"])
+                row[f"{ch}_{lab}_peak"] = b.get("peak")
+                row[f"{ch}_{lab}_rms"] = b.get("rms")
+            if requirement is not None:
+                row[f"{ch}_pass"] = c.get("pass")
+                row[f"{ch}_worst_margin_db"] = c.get("worst_margin_db")
+        m = rep.get("motorization")
+        if mot and m and "error" not in m:
+            row.update({"available_torque_Nm": m["available_torque_Nm"], "required_torque_Nm": m["required_torque_Nm"],
+                        "motorization_factor": m["motorization_factor"], "torque_margin": m["torque_margin"],
+                        "motorization_pass": m["pass"]})
+        row["error"] = (r.get("error") or "").replace("\n", " ")[:500]
+        rows.append(row)
+    return cols, rows
+
+
+def _cell(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def write_summary(out: Path, cols: list[str], rows: list[dict]) -> Path:
+    """``OUT/summary.csv`` (floats as their shortest round-trip repr; atomic)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for row in rows:
+        w.writerow([_cell(row.get(c)) for c in cols])
+    path = out / "summary.csv"
+    tmp = out / "summary.csv.tmp"
+    tmp.write_text(buf.getvalue())
+    os.replace(tmp, path)
+    return path

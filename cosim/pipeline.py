@@ -1,0 +1,175 @@
+"""One run of a scenario: run -> write results -> analyse -> report (docs/architecture.md section 2).
+
+Used by ``cosim run`` (:func:`run_to_folder`: results files, ``report.json``, figures) and by each
+run of a DoE (:func:`simulate` then :func:`analyse`, whose report and spectra the sweep writes into
+its run folder), so a DoE run and ``cosim run`` of the same scenario give the same analysis.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim.errors import InputError
+
+MIN_SAMPLES = 16  # fewer samples cannot give a spectrum (cosim.analysis.spectra.analyze)
+
+
+def simulate(scenario, *, record: list[str] | None = None, decimation: int | None = None,
+             progress: bool | None = False, extract: Callable[[Path], Path] | None = None):
+    """Run ``scenario`` and return its :class:`cosim.engine.master.RunResult` (units always freed).
+
+    Parameters
+    ----------
+    scenario : a loaded :class:`cosim.model.scenario.Scenario` (overrides applied).
+    record, decimation : columns to record and their decimation (None: the scenario's).
+    progress : progress bar (None: the scenario's setting).
+    extract : extraction of the FMU archives (``Path -> folder``) for every unit, e.g. a worker's
+        cache; None: :func:`cosim.fmi.archive.safe_extract`.
+    """
+    from cosim.engine.master import Master
+    from cosim.model.system import System
+
+    system = System(scenario)
+    if extract is not None:
+        for unit in system.units.values():  # before the master instantiates them
+            unit.extract = extract
+    master = Master(system, record=record, decimation=decimation, progress=progress)
+    try:
+        return master.run()
+    finally:
+        master.free()
+
+
+def pick_channels(columns: list[str], data: np.ndarray, wanted: list[str] | None) -> dict[str, np.ndarray]:
+    """The load channels to analyse: the interface loads (``loads.Tz`` -> ``Tz``), or ``wanted``
+    (short load names such as ``Tz`` or recorded column names)."""
+    from cosim.analysis.report import load_channels_of
+
+    auto = load_channels_of(columns, data, None)
+    if not wanted:
+        return auto
+    out = {}
+    for w in wanted:
+        if w in auto:
+            out[w] = auto[w]
+        elif w in columns:
+            out.update(load_channels_of(columns, data, [w]))
+        else:
+            raise InputError(f"analysis.channels: no recorded channel {w!r} (recorded: {', '.join(columns)})")
+    return out
+
+
+@dataclass
+class Analysis:
+    """What :func:`analyse` gives.
+
+    Attributes
+    ----------
+    report : per channel rms, lines, bands, verdicts and ``meta`` (JSON-ready: no arrays).
+    spectra : ``{channel: (frequency Hz float64, amplitude float32)}`` up to the highest band edge,
+        when asked.
+    """
+
+    report: dict
+    spectra: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+
+
+def analyse(result, settings: tuple, *, figures_dir: Path | None = None, title: str = "",
+            spectra: bool = False) -> Analysis:
+    """Micro-vibration analysis of a run's load channels.
+
+    Parameters
+    ----------
+    result : the run (what was recorded, complete or not).
+    settings : ``(bands, requirement, settle_time s, channels)`` of
+        :func:`cosim.analysis.report.analysis_settings`.
+    figures_dir : write one PNG per channel there.
+    title : figure title.
+    spectra : also return the amplitude spectra up to the highest band edge (the DoE's overlays).
+
+    Raises
+    ------
+    InputError
+        When the run recorded no load channel, or too few samples after the settle time.
+    """
+    from cosim.analysis.spectra import analyze, channel_results, strip_spectra, uniform_channels
+
+    bands, requirement, settle, wanted = settings
+    channels = pick_channels(result.columns, result.data, wanted)
+    if not channels:
+        raise InputError("the run recorded no load channel (Fx, Fy, Fz, Tx, Ty, Tz) to analyse")
+    # at most half the recorded span is left out (a short run still gets a spectrum)
+    settle = min(settle, 0.5 * float(result.time[-1] - result.time[0]))
+    time_, channels = uniform_channels(result.time, channels)  # variable step (ECCO): resample
+    full = analyze(time_, channels, bands, requirement, settle)
+    if figures_dir is not None:
+        from cosim.analysis.plots import plot_channel
+
+        sel = time_ >= time_[0] + settle
+        for ch, r in channel_results(full).items():
+            plot_channel(ch, time_[sel], np.asarray(channels[ch])[sel], r, figures_dir, requirement, title)
+    kept = None
+    if spectra:
+        f_max = max(hi for _, hi in bands) if bands else None
+        kept = {}
+        for ch, r in channel_results(full).items():
+            f_a, a = r["_spectra"][0], r["_spectra"][1]
+            sel = f_a <= f_max if f_max else slice(None)
+            kept[ch] = (np.asarray(f_a[sel], dtype=np.float64), np.asarray(a[sel], dtype=np.float32))
+    return Analysis(strip_spectra(full), kept)
+
+
+def can_analyse(result) -> bool:
+    """Whether a run has load channels and enough samples for :func:`analyse`."""
+    from cosim.analysis.report import load_channels_of
+
+    return bool(load_channels_of(result.columns, result.data, None)) and len(result.time) >= MIN_SAMPLES
+
+
+def _json_default(o):
+    if isinstance(o, np.floating | np.integer):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+@dataclass
+class FolderRun:
+    """What :func:`run_to_folder` gives: the run, its metadata and its report (``report.json``)."""
+
+    result: object
+    meta: dict
+    report: dict
+
+
+def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bool = True,
+                  progress: bool | None = None, extract: Callable[[Path], Path] | None = None) -> FolderRun:
+    """Run ``scenario`` and write ``results.csv``, ``.mat``, ``.meta.json``, ``report.json`` and figures.
+
+    A run that stopped early (unit failure, Ctrl-C) is written and analysed up to where it stopped,
+    so what was recorded can be looked at; a run without load channels or with fewer than 16
+    samples gets a ``report.json`` with its metadata only.
+    """
+    from cosim.analysis.report import analysis_settings
+    from cosim.analysis.results import write_results
+
+    out_dir = Path(out_dir)
+    result = simulate(scenario, progress=progress if progress is not None else scenario.experiment.progress,
+                      extract=extract)
+    meta = write_results(result, scenario, out_dir)
+    report: dict = {"run": meta}
+    if analysis and can_analyse(result):
+        ana = analyse(result, analysis_settings(scenario.analysis, scenario.path.parent),
+                      figures_dir=out_dir if figures else None, title=scenario.path.stem)
+        report = {"run": meta, "analysis": ana.report}
+        text = json.dumps(report, indent=2, default=_json_default)
+    else:
+        text = json.dumps(report, indent=2)
+    (out_dir / "report.json").write_text(text)
+    return FolderRun(result, meta, report)
