@@ -122,7 +122,8 @@ def cmd_correlate(args) -> int:
             raise InputError(f"--bearing {args.bearing!r}: give BALLS,D_BALL/D_PITCH[,CONTACT_ANGLE_DEG], "
                              "e.g. 11,0.2,0") from None
     settings = Settings(alpha=args.false_alarm, fit_window=args.fit_window, workers=args.workers,
-                        bic_threshold=args.bic_threshold, f_max=args.f_max, bearing=geometry)
+                        scheduler=args.scheduler, bic_threshold=args.bic_threshold, f_max=args.f_max,
+                        bearing=geometry)
     t0 = time.perf_counter()
     rep = correlate(args.record, args.output, scenario=args.scenario, fmu_dir=args.fmu_dir, settings=settings,
                     figures=not args.no_figures,
@@ -246,7 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--false-alarm", type=float, default=0.01, help="family-wise false-alarm probability")
     c.add_argument("--bic-threshold", type=float, default=6.0, help="BIC drop an effect must give")
     c.add_argument("--f-max", type=float, default=500.0, help="upper frequency of the comparison (Hz)")
-    c.add_argument("--workers", type=int, default=2, help="parallel model runs")
+    c.add_argument("--workers", type=int, default=2, help="parallel model runs (local worker processes)")
+    c.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run the model runs on this dask.distributed scheduler (--workers is then ignored)")
     c.add_argument("--bearing", help="wave-generator bearing geometry BALLS,D_BALL/D_PITCH[,CONTACT_DEG] that "
                    "bounds the orders a bearing ripple may take (default 11,0.2,0)")
     c.add_argument("--no-figures", action="store_true")

@@ -3,7 +3,7 @@
 One module per concern (docs/correlation.md, docs/architecture.md):
 
 - :mod:`.operating` -- the record's operating point, the scenario's unit roles;
-- :mod:`.runner` -- model runs at that point (parallel, cached);
+- :mod:`.runner` -- model runs at that point (cached; local processes or a dask scheduler);
 - :mod:`.spectral`, :mod:`.residual` -- exact-frequency lines, detection, windows, evaluations;
 - :mod:`.effects`, :mod:`.broadband` -- the catalogue of candidate effects, one class each;
 - :mod:`.fit`, :mod:`.criteria` -- least squares with intervals, information criteria;
@@ -56,7 +56,7 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
 
 
 def evaluate_scenario(record_path: str | Path, scenario: str | Path, fmu_dir: str | Path | None = None,
-                      baseline: str | Path | None = None, workers: int = 2) -> dict:
+                      baseline: str | Path | None = None, workers: int = 2, scheduler: str | None = None) -> dict:
     """Errors of ``scenario`` against a record at the record's operating point, next to the errors of
     the nominal model of the record's configuration (cross-validation: nothing is refitted)."""
     rec = read_record(record_path, require_sidecar=True)
@@ -64,7 +64,7 @@ def evaluate_scenario(record_path: str | Path, scenario: str | Path, fmu_dir: st
     delay = None
     for key, path in (("before", baseline), ("after", Path(scenario))):
         cor = Correlator(rec, Path(path) if path else None, Path(fmu_dir) if fmu_dir else None,
-                         Settings(fit_window=0.0, workers=workers))
+                         Settings(fit_window=0.0, workers=workers, scheduler=scheduler))
         try:
             if delay is not None:
                 cor.delay = delay

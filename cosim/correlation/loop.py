@@ -53,7 +53,8 @@ class Settings:
     f_min, f_max : Hz, comparison band (capped at 0.4 fs: the facility's anti-alias filter).
     fit_window : s of the record the fit uses (0: two thirds); at least a third is held out.
     max_rounds : effects added at most.
-    workers : parallel model runs.
+    workers : parallel model runs (local worker processes).
+    scheduler : ``tcp://HOST:PORT`` of a dask.distributed scheduler for the model runs (None: local).
     held_out_ratio : share of its fit-window improvement a candidate must show on the held-out part.
     min_phase_coherence : coherence across segments of a locked effect's residual lines.
     bearing : wave-generator bearing geometry (orders a bearing ripple may take).
@@ -67,6 +68,7 @@ class Settings:
     max_rounds: int = 5
     max_lines: int = 40
     workers: int = 2
+    scheduler: str | None = None
     line_tol_bins: float = 1.5
     held_out_ratio: float = 0.5
     min_phase_coherence: float = 0.8
@@ -123,7 +125,8 @@ class Correlator:
         self.win = {"fit": Window(x, self.fs, 0, self.fit_n), "held": Window(x, self.fs, self.fit_n, n),
                     "full": Window(x, self.fs, 0, n)}
         self.runner = ModelRunner(self.scenario_path, operating_overrides(self.op, self.roles), self.channels,
-                                  self.op, fmu_dir=fmu_dir, workers=self.s.workers)
+                                  self.op, fmu_dir=fmu_dir, workers=self.s.workers,
+                                  scheduler=self.s.scheduler)
         self.drive = DriveFrequencies(self.op.step_rate, self.op.microsteps, int(self.nominal("motor", "rotor_teeth")),
                                       int(self.nominal("hd", "ratio")))
         w = self.win["fit"]

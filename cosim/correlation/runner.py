@@ -4,32 +4,39 @@ Each run starts at drive start (t = 0) and lasts the drive time before the recor
 length asked for, so the model has settled exactly as long as the hardware had.  Its high-rate
 interface loads are low-passed (zero-phase FIR at 0.45 fs_record) and kept; :meth:`ModelRunner.sample`
 evaluates them at the record's instants shifted by the alignment delay.  Runs are cached by
-their parameters and length, and run in parallel worker processes.
+their parameters and length, and run on the platform's one executor (:mod:`cosim.doe.executors`):
+local worker processes, or a dask scheduler (``Settings.scheduler``), with its crash handling (a
+worker that dies fails the run with the signal instead of breaking every run in flight).  A dask
+worker must see the scenario, its parameter sets and the FMUs at the same paths (same checkout or
+a shared file system).
 """
 
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 from scipy import signal
 
 from cosim.correlation.operating import OperatingPoint
+from cosim.doe.executors import Executor, TaskFailure, make_executor, run_all
+from cosim.doe.worker_env import WorkerEnv
 from cosim.errors import InputError
 from cosim.model.scenario import load_scenario, use_fmu_dir
 
 
-def run_job(job: dict) -> dict:
-    """Worker: run one model variant and return the recorded load channels (high rate)."""
-    from cosim.engine.master import run_scenario
+def run_job(job: dict, env: WorkerEnv | None = None) -> dict:
+    """Worker: run one model variant and return the recorded load channels (high rate).
+
+    ``env``: the worker's environment (its FMU extraction cache); None in the calling process."""
+    from cosim.pipeline import simulate
 
     sc = load_scenario(job["scenario"], job["overrides"])
     if job.get("fmu_dir"):
         use_fmu_dir(sc, Path(job["fmu_dir"]))
-    res = run_scenario(sc, record=job["record"], decimation=1, progress=False)
+    res = simulate(sc, record=job["record"], decimation=1, progress=False,
+                   extract=env.extract if env is not None else None)
     if not res.completed:
         return {"error": res.error}
     return {"time": res.time, "data": {c: res.column(c) for c in job["record"]}}
@@ -45,21 +52,23 @@ class ModelRunner:
     channels : record channel -> recorded model column (``loads.Tz``).
     op : the record's operating point.
     fmu_dir : take the FMUs from this folder.
-    workers : parallel model runs (worker processes).
+    workers : parallel model runs (local worker processes; 1: in this process).
+    scheduler : ``tcp://HOST:PORT`` of a dask.distributed scheduler that runs every model run instead.
     """
 
     def __init__(self, scenario_path: Path, base_overrides: dict, channels: dict[str, str], op: OperatingPoint,
-                 fmu_dir: Path | None = None, workers: int = 2):
+                 fmu_dir: Path | None = None, workers: int = 2, scheduler: str | None = None):
         self.scenario_path = Path(scenario_path)
         self.base = dict(base_overrides)
         self.channels = channels
         self.op = op
         self.fmu_dir = fmu_dir
         self.workers = max(1, workers)
+        self.scheduler = scheduler
         self.cache: dict[str, dict] = {}
         self.runs = 0
         self.simulated_s = 0.0
-        self._pool: ProcessPoolExecutor | None = None
+        self._executor: Executor | None = None  # started at the first batch that needs it
 
     @staticmethod
     def _key(params: dict, duration: float) -> str:
@@ -77,13 +86,15 @@ class ModelRunner:
         uniq = {k: v for k, v in zip(keys, variants, strict=True) if k not in self.cache}
         if uniq:
             jobs = [self._job(v, duration) for v in uniq.values()]
-            if self.workers > 1 and len(jobs) > 1:
-                if self._pool is None:
-                    self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context("spawn"))
-                results = list(self._pool.map(run_job, jobs))
-            else:
+            if self.scheduler or (self.workers > 1 and len(jobs) > 1):
+                if self._executor is None:
+                    self._executor = make_executor(self.workers, self.scheduler)
+                results = run_all(self._executor, run_job, jobs)
+            else:  # one run: no worker to start or to ship the arrays back from
                 results = [run_job(j) for j in jobs]
             for k, r in zip(uniq, results, strict=True):
+                if isinstance(r, TaskFailure):
+                    raise InputError(f"model run failed: {r.message}")
                 if "error" in r:
                     raise InputError(f"model run failed: {r['error']}")
                 self.cache[k] = self._condition(r)
@@ -110,6 +121,7 @@ class ModelRunner:
         return {ch: np.interp(tq, result["time"], x) for ch, x in result["data"].items()}
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(cancel_futures=True)
-            self._pool = None
+        """Stop the executor's workers (a run in flight is killed)."""
+        if self._executor is not None:
+            self._executor.close()
+            self._executor = None
