@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""DoE throughput on 1 and 2 worker processes, side by side (run on demand, not in the test suite).
+"""DoE throughput on 1 and 2 worker processes, and our pool next to a dask LocalCluster (on demand).
 
-    python benchmarks/doe_throughput.py [--runs 16] [--stop 1.5] [--reps 3] [--short]
+    python benchmarks/doe_throughput.py [--runs 16] [--stop 1.5] [--reps 3] [--short] [--dask]
 
 The sweep is the LHS example (scenarios/doe/lhs_example.toml: breadboard, four factors) with
 ``n = RUNS`` runs of ``STOP`` simulated seconds each: engineers sweep hundreds of runs of seconds
@@ -17,6 +17,13 @@ workers: the start-up (pool, imports, planning), the parent's writing and an unb
 ``speedup_2_over_1`` is the ratio of the median throughputs.  ``cpu_ceiling_2_over_1`` is what two
 processes of a pure CPU loop get over one, measured before each repetition: on a shared 2-core
 machine that is the best any sweep can do at that moment (2.0 when the machine is idle).
+
+``--dask`` puts the executors side by side instead, in the same run and on the same sweeps: our
+process pool (2 workers) and a ``distributed.LocalCluster(n_workers=2, processes=True,
+threads_per_worker=1)`` whose workers get the same one-thread BLAS limits, alternating which goes
+first.  ``dask`` is the sweep's wall time on a cluster already running, ``dask+start`` adds the
+cluster's own start-up (what using a LocalCluster as the local pool would cost each ``cosim doe``).
+With ``--short`` it does so for the short runs too.
 """
 
 from __future__ import annotations
@@ -133,6 +140,94 @@ def doe_throughput(stop: float, runs: int, reps: int = 1, ceiling: bool = True) 
     return out
 
 
+def _dask_sweep(doe: Path, folder: Path, stop: float, workers: int = 2) -> dict:
+    """The sweep on a fresh LocalCluster of ``workers`` processes: start-up and sweep wall times."""
+    from distributed import LocalCluster
+
+    from cosim.doe import run_doe
+    from cosim.doe.executors import WORKER_THREAD_ENV
+
+    env = {k: os.environ.get(k, "1") for k in WORKER_THREAD_ENV}  # as our pool's workers get them
+    t0 = time.perf_counter()
+    with LocalCluster(n_workers=workers, processes=True, threads_per_worker=1, dashboard_address=None,
+                      silence_logs=40, env=env) as cluster:
+        start = time.perf_counter() - t0
+        out = folder / "dask"
+        t1 = time.perf_counter()
+        res = run_doe(doe, out, scheduler=cluster.scheduler_address, progress=False, figures=False,
+                      overrides={"experiment.stop": stop})
+        wall = time.perf_counter() - t1
+    if res.failed:
+        raise RuntimeError(f"{res.failed} run(s) failed in the dask sweep ({out})")
+    per_run = [json.loads((out / "runs" / f"{i:04d}" / "status.json").read_text())["wall_time_s"]
+               for i in range(res.n_runs)]
+    return {"wall_s": wall, "start_s": start, "run_s": statistics.median(per_run),
+            "summary": (out / "summary.csv").read_text()}
+
+
+def pool_vs_dask(stop: float, runs: int, reps: int = 1, workers: int = 2) -> dict:
+    """Our process pool and a dask LocalCluster, ``workers`` processes each, on the same sweep.
+
+    Returns medians over ``reps`` alternating repetitions: ``pool`` and ``dask`` (``wall_s``,
+    ``runs_per_s``, ``median_run_s``; dask also ``start_s``, its cluster start-up), the ratios
+    ``dask_over_pool`` (sweep wall times, cluster running) and ``dask_with_start_over_pool``, and
+    whether the two ``summary.csv`` were identical in every repetition.
+    """
+    ensure_fmus()
+    pool_w, pool_run, dask_w, dask_start, dask_run = [], [], [], [], []
+    identical = True
+    load = [os.getloadavg()[0]]
+    with tempfile.TemporaryDirectory(prefix="cosim_doe_bench_") as tmp:
+        folder = Path(tmp)
+        doe = _doe_file(folder, runs)
+        for rep in range(max(1, reps)):
+            order = ("pool", "dask") if rep % 2 == 0 else ("dask", "pool")
+            summaries = {}
+            for which in order:
+                f = folder / f"rep{rep}_{which}"
+                if which == "pool":
+                    r = _sweep(doe, f, workers, stop)
+                    pool_w.append(r["wall_s"])
+                    pool_run.append(r["run_s"])
+                    summaries[which] = (f / f"w{workers}" / "summary.csv").read_text()
+                else:
+                    r = _dask_sweep(doe, f, stop, workers)
+                    dask_w.append(r["wall_s"])
+                    dask_start.append(r["start_s"])
+                    dask_run.append(r["run_s"])
+                    summaries[which] = r["summary"]
+            identical = identical and summaries["pool"] == summaries["dask"]
+            load.append(os.getloadavg()[0])
+    med = statistics.median
+    out = {"doe": str(DOE.relative_to(ROOT)), "simulated_s": stop, "runs": runs, "reps": max(1, reps),
+           "workers": workers,
+           "pool": {"wall_s": med(pool_w), "runs_per_s": runs / med(pool_w), "median_run_s": med(pool_run),
+                    "walls_s": pool_w},
+           "dask": {"wall_s": med(dask_w), "start_s": med(dask_start), "runs_per_s": runs / med(dask_w),
+                    "median_run_s": med(dask_run), "walls_s": dask_w, "starts_s": dask_start},
+           "summary_identical": identical, "load_average_1min": load}
+    out["dask_over_pool"] = out["dask"]["wall_s"] / out["pool"]["wall_s"]
+    out["dask_with_start_over_pool"] = med([(w + s) / p for w, s, p in zip(dask_w, dask_start, pool_w,
+                                                                            strict=True)])
+    return out
+
+
+def _dask_table(results: list[dict]) -> str:
+    head = (f"{'sweep':<18}{'executor':>12}{'wall [s]':>10}{'start [s]':>11}{'runs/s':>9}{'run [s]':>9}"
+            f"{'/ pool':>8}{'identical':>11}")
+    lines = [head, "-" * len(head)]
+    for r in results:
+        name = f"{r['runs']} x {r['simulated_s']:g} s"
+        p, d = r["pool"], r["dask"]
+        lines.append(f"{name:<18}{'own pool':>12}{p['wall_s']:>10.2f}{'':>11}{p['runs_per_s']:>9.3f}"
+                     f"{p['median_run_s']:>9.3f}{1.0:>8.2f}{str(r['summary_identical']):>11}")
+        lines.append(f"{'':<18}{'dask':>12}{d['wall_s']:>10.2f}{d['start_s']:>11.2f}{d['runs_per_s']:>9.3f}"
+                     f"{d['median_run_s']:>9.3f}{r['dask_over_pool']:>8.2f}")
+        lines.append(f"{'':<18}{'dask+start':>12}{d['wall_s'] + d['start_s']:>10.2f}{'':>11}{'':>9}{'':>9}"
+                     f"{r['dask_with_start_over_pool']:>8.2f}")
+    return "\n".join(lines)
+
+
 def _table(results: list[dict]) -> str:
     head = (f"{'sweep':<18}{'workers':>8}{'wall [s]':>10}{'runs/s':>9}{'run [s]':>9}{'overhead [s]':>14}"
             f"{'speed-up':>10}{'CPU ceiling':>13}")
@@ -154,13 +249,21 @@ def main() -> int:
     ap.add_argument("--stop", type=float, default=1.5, help="simulated seconds per run (default 1.5)")
     ap.add_argument("--reps", type=int, default=3, help="alternating repetitions, median reported (default 3)")
     ap.add_argument("--short", action="store_true", help="also the 8 runs of 0.5 s of the quick benchmark")
+    ap.add_argument("--dask", action="store_true",
+                    help="our process pool next to a dask LocalCluster (2 workers each) instead of 1 vs 2 workers")
     ap.add_argument("--json", type=Path, help="write the results there")
     args = ap.parse_args()
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
-    results = [doe_throughput(args.stop, args.runs, args.reps)]
-    if args.short:
-        results.append(doe_throughput(0.5, 8, args.reps))
-    print(_table(results))
+    if args.dask:
+        results = [pool_vs_dask(args.stop, args.runs, args.reps)]
+        if args.short:
+            results.append(pool_vs_dask(0.5, 8, args.reps))
+        print(_dask_table(results))
+    else:
+        results = [doe_throughput(args.stop, args.runs, args.reps)]
+        if args.short:
+            results.append(doe_throughput(0.5, 8, args.reps))
+        print(_table(results))
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     for r in results:
         print(json.dumps(r))
