@@ -17,13 +17,13 @@ from cosim.errors import InputError
 from cosim.model.scenario import Scenario, find_line
 
 DESIGNS = ("full_factorial", "latin_hypercube", "monte_carlo")
-TOP_KEYS = {"title", "description", "scenario", "design", "seed", "n", "base", "factor", "monte_carlo",
-            "analysis", "motorization", "execution"}
-FACTOR_KEYS = {"parameter", "levels", "range", "count", "scale", "distribution", "mean", "std", "spread",
-               "integer", "description"}
-MC_KEYS = {"datasheet_spreads", "spreads", "exclude", "distribution", "truncate"}
-ANALYSIS_KEYS = {"channels", "bands", "requirement", "settle_time", "metric"}
-EXECUTION_KEYS = {"workers", "timeout"}
+TOP_KEYS = frozenset({"title", "description", "scenario", "design", "seed", "n", "base", "factor", "monte_carlo",
+                      "analysis", "motorization", "execution"})
+FACTOR_KEYS = frozenset({"parameter", "levels", "range", "count", "scale", "distribution", "mean", "std", "spread",
+                         "integer", "description"})
+MC_KEYS = frozenset({"datasheet_spreads", "spreads", "exclude", "distribution", "truncate"})
+ANALYSIS_KEYS = frozenset({"channels", "bands", "requirement", "settle_time", "metric"})
+EXECUTION_KEYS = frozenset({"workers", "timeout"})
 DISTRIBUTIONS = ("uniform", "normal", "loguniform")
 METRICS = ("peak", "rms")
 SPREAD_RE = re.compile(r"#.*?\bspread\s+([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)")
