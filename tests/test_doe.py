@@ -407,7 +407,8 @@ def test_timed_out_and_crashed_runs_leave_nothing_behind(tmp_path, all_fmus, mon
     res = run_doe(doe, tmp_path / "out", workers=2, timeout=6.0, progress=False, figures=False, fmu_dir=all_fmus,
                   run=hang_on_2_segfault_on_8_microsteps)
     rows = read_summary(tmp_path / "out")
-    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed", "ok"], [(r["status"], r["error"]) for r in rows]
+    assert [r["status"] for r in rows] == ["ok", "failed", "ok", "failed", "ok"], [
+        (r["status"], r["error"]) for r in rows]
     assert "timed out after 6 s" in rows[1]["error"] and "SIGSEGV" in rows[3]["error"]
     assert res.ok == 3 and res.ran == [0, 1, 2, 3, 4]
     assert list(tmp.iterdir()) == []

@@ -14,15 +14,14 @@ from distributed.diagnostics.plugin import WorkerPlugin
 
 from cosim.doe.worker_env import ExtractionCache, WorkerEnv
 
-NAME = "cosim-worker-env"
-
 
 class EnvPlugin(WorkerPlugin):
-    """One :class:`WorkerEnv` per dask worker (its FMU extraction cache), removed at teardown."""
+    """One :class:`WorkerEnv` per dask worker (its FMU extraction cache), removed at teardown.
 
-    name = NAME
+    ``name``: one per executor, so that two sweeps on one cluster do not replace each other's."""
 
-    def __init__(self) -> None:
+    def __init__(self, name: str) -> None:
+        self.name = name
         self.env: WorkerEnv | None = None
 
     def setup(self, worker) -> None:
@@ -35,11 +34,11 @@ class EnvPlugin(WorkerPlugin):
             self.env = None
 
 
-def worker_env() -> WorkerEnv:
-    """This dask worker's environment (a bare one if the plugin is not there)."""
+def worker_env(name: str) -> WorkerEnv:
+    """This dask worker's environment of plugin ``name`` (a bare one if the plugin is not there)."""
     from distributed import get_worker
 
-    plugin = get_worker().plugins.get(NAME)
+    plugin = get_worker().plugins.get(name)
     if plugin is None or plugin.env is None:
         return WorkerEnv(Path(tempfile.gettempdir()))
     return plugin.env

@@ -362,11 +362,11 @@ class _Shipped:
     files: dict
 
 
-def _dask_call(fn: TaskFn, task, shipped: _Shipped | None):
+def _dask_call(fn: TaskFn, task, shipped: _Shipped | None, plugin: str):
     """On a dask worker: ``fn(task, env)`` with this worker's environment and the batch's files."""
     from cosim.doe.dask_plugin import worker_env
 
-    return _call(fn, task, worker_env().with_files(shipped.files if shipped is not None else None))
+    return _call(fn, task, worker_env(plugin).with_files(shipped.files if shipped is not None else None))
 
 
 class DaskExecutor:
@@ -391,10 +391,11 @@ class DaskExecutor:
         self.description = f"dask {address}"
         self._id = uuid.uuid4().hex[:12]
         self._batches = itertools.count()
-        from cosim.doe.dask_plugin import NAME, EnvPlugin
+        from cosim.doe.dask_plugin import EnvPlugin
 
+        self._plugin = f"cosim-worker-env-{self._id}"
         try:
-            self.client.register_plugin(EnvPlugin(), name=NAME)
+            self.client.register_plugin(EnvPlugin(self._plugin), name=self._plugin)
         except BaseException:
             self.close()
             raise
@@ -410,8 +411,8 @@ class DaskExecutor:
         shipped = self.client.scatter(_Shipped(ship(list(files))), broadcast=True, hash=False) if files else None
         futures = {}
         for i, t in enumerate(tasks):
-            fut = self.client.submit(_dask_call, fn, t, shipped, key=f"cosim-{self._id}-{batch}-{i:05d}",
-                                     pure=False)
+            fut = self.client.submit(_dask_call, fn, t, shipped, self._plugin,
+                                     key=f"cosim-{self._id}-{batch}-{i:05d}", pure=False)
             futures[fut.key] = (fut, i)
         for fut in as_completed([f for f, _ in futures.values()]):
             index = futures[fut.key][1]
@@ -424,5 +425,9 @@ class DaskExecutor:
 
     def close(self) -> None:
         if self.client is not None:
+            try:  # the workers' folders go now, not when the cluster ends
+                self.client.unregister_worker_plugin(self._plugin)
+            except Exception:  # noqa: S110 (a scheduler already gone: nothing left to clean)
+                pass
             self.client.close()
             self.client = None
