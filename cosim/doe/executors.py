@@ -7,8 +7,9 @@
   every worker's pipe *and its process sentinel*: a worker that dies during a task (segfault in a
   unit's native code, ``os._exit``, out of memory) yields a :class:`TaskFailure` naming the signal
   for exactly that task, the worker is replaced and the other tasks go on; a task longer than the
-  timeout is killed and failed the same way.  A worker that returns a result gets its next task
-  before the parent handles the result, so it never waits for the parent;
+  timeout (counted from when its worker has received it and imported what it needs, so a fresh
+  worker's start-up is not the task's) is killed and failed the same way.  A worker that returns a
+  result gets its next task before the parent handles the result, so it never waits for the parent;
 - :class:`DaskExecutor` -- a dask.distributed scheduler (``tcp://HOST:PORT``): one task per item,
   files shipped once to every worker; a task that kills its worker is retried by the scheduler and
   ends as a :class:`TaskFailure` when it keeps killing workers (``KilledWorker``);

@@ -43,8 +43,8 @@ class DoeOptions:
     figures : write the figures.
     fmu_dir : take the FMUs from this folder (same file names).
     overrides : ``{"unit.param" | "experiment.key": value}`` applied after the DoE's ``[base]``.
-    timeout : s; a run longer than this is killed and failed (local processes; None: ``[execution]
-        timeout``, else no limit).
+    timeout : s; a run longer than this (from when its worker starts it) is killed and failed (local
+        processes; None: ``[execution] timeout``, else no limit).
     run : the task function ``(task, env) -> result`` run for each point, :func:`execute_run`; a
         module-level function (workers import it by name), e.g. one that wraps it to profile runs.
     """
