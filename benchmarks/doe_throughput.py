@@ -23,7 +23,8 @@ process pool (2 workers) and a ``distributed.LocalCluster(n_workers=2, processes
 threads_per_worker=1)`` whose workers get the same one-thread BLAS limits, alternating which goes
 first.  ``dask`` is the sweep's wall time on a cluster already running, ``dask+start`` adds the
 cluster's own start-up (what using a LocalCluster as the local pool would cost each ``cosim doe``).
-With ``--short`` it does so for the short runs too.
+``--dask-noprof`` adds a cluster whose workers run without dask's statistical profiler.  With
+``--short`` it does so for the short runs too.
 """
 
 from __future__ import annotations
@@ -140,8 +141,11 @@ def doe_throughput(stop: float, runs: int, reps: int = 1, ceiling: bool = True) 
     return out
 
 
-def _dask_sweep(doe: Path, folder: Path, stop: float, workers: int = 2) -> dict:
-    """The sweep on a fresh LocalCluster of ``workers`` processes: start-up and sweep wall times."""
+def _dask_sweep(doe: Path, folder: Path, stop: float, workers: int = 2, config: dict | None = None) -> dict:
+    """The sweep on a fresh LocalCluster of ``workers`` processes: start-up and sweep wall times.
+
+    ``config``: dask settings for the cluster (its nannies pass them to the workers)."""
+    import dask
     from distributed import LocalCluster
 
     from cosim.doe import run_doe
@@ -149,8 +153,8 @@ def _dask_sweep(doe: Path, folder: Path, stop: float, workers: int = 2) -> dict:
 
     env = {k: os.environ.get(k, "1") for k in WORKER_THREAD_ENV}  # as our pool's workers get them
     t0 = time.perf_counter()
-    with LocalCluster(n_workers=workers, processes=True, threads_per_worker=1, dashboard_address=None,
-                      silence_logs=40, env=env) as cluster:
+    with dask.config.set(config or {}), LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
+                                                     dashboard_address=None, silence_logs=40, env=env) as cluster:
         start = time.perf_counter() - t0
         out = folder / "dask"
         t1 = time.perf_counter()
@@ -165,50 +169,57 @@ def _dask_sweep(doe: Path, folder: Path, stop: float, workers: int = 2) -> dict:
             "summary": (out / "summary.csv").read_text()}
 
 
-def pool_vs_dask(stop: float, runs: int, reps: int = 1, workers: int = 2) -> dict:
+# dask variants measured: its defaults, and without the worker's statistical profiler (a thread that
+# samples every thread's stack every 10 ms: it takes the GIL from a run that needs it all the time)
+DASK_VARIANTS = {"dask": None, "dask_noprof": {"distributed.worker.profile.enabled": False}}
+
+
+def pool_vs_dask(stop: float, runs: int, reps: int = 1, workers: int = 2, variants: tuple = ("dask",)) -> dict:
     """Our process pool and a dask LocalCluster, ``workers`` processes each, on the same sweep.
 
-    Returns medians over ``reps`` alternating repetitions: ``pool`` and ``dask`` (``wall_s``,
-    ``runs_per_s``, ``median_run_s``; dask also ``start_s``, its cluster start-up), the ratios
-    ``dask_over_pool`` (sweep wall times, cluster running) and ``dask_with_start_over_pool``, and
-    whether the two ``summary.csv`` were identical in every repetition.
+    ``variants``: keys of :data:`DASK_VARIANTS`.  Returns medians over ``reps`` repetitions, rotating
+    which executor goes first: ``pool`` and each variant (``wall_s``, ``runs_per_s``,
+    ``median_run_s``; dask also ``start_s``, its cluster start-up), the ratios
+    ``VARIANT_over_pool`` (sweep wall times, cluster running) and ``VARIANT_with_start_over_pool``,
+    and whether every ``summary.csv`` was identical to the pool's.
     """
     ensure_fmus()
-    pool_w, pool_run, dask_w, dask_start, dask_run = [], [], [], [], []
+    names = ("pool", *variants)
+    walls: dict = {n: [] for n in names}
+    starts: dict = {n: [] for n in names}
+    run_s: dict = {n: [] for n in names}
     identical = True
     load = [os.getloadavg()[0]]
     with tempfile.TemporaryDirectory(prefix="cosim_doe_bench_") as tmp:
         folder = Path(tmp)
         doe = _doe_file(folder, runs)
         for rep in range(max(1, reps)):
-            order = ("pool", "dask") if rep % 2 == 0 else ("dask", "pool")
+            k = rep % len(names)
             summaries = {}
-            for which in order:
+            for which in names[k:] + names[:k]:  # rotate which goes first
                 f = folder / f"rep{rep}_{which}"
                 if which == "pool":
                     r = _sweep(doe, f, workers, stop)
-                    pool_w.append(r["wall_s"])
-                    pool_run.append(r["run_s"])
                     summaries[which] = (f / f"w{workers}" / "summary.csv").read_text()
                 else:
-                    r = _dask_sweep(doe, f, stop, workers)
-                    dask_w.append(r["wall_s"])
-                    dask_start.append(r["start_s"])
-                    dask_run.append(r["run_s"])
+                    r = _dask_sweep(doe, f, stop, workers, DASK_VARIANTS[which])
+                    starts[which].append(r["start_s"])
                     summaries[which] = r["summary"]
-            identical = identical and summaries["pool"] == summaries["dask"]
+                walls[which].append(r["wall_s"])
+                run_s[which].append(r["run_s"])
+            identical = identical and all(summaries[n] == summaries["pool"] for n in names)
             load.append(os.getloadavg()[0])
     med = statistics.median
     out = {"doe": str(DOE.relative_to(ROOT)), "simulated_s": stop, "runs": runs, "reps": max(1, reps),
-           "workers": workers,
-           "pool": {"wall_s": med(pool_w), "runs_per_s": runs / med(pool_w), "median_run_s": med(pool_run),
-                    "walls_s": pool_w},
-           "dask": {"wall_s": med(dask_w), "start_s": med(dask_start), "runs_per_s": runs / med(dask_w),
-                    "median_run_s": med(dask_run), "walls_s": dask_w, "starts_s": dask_start},
-           "summary_identical": identical, "load_average_1min": load}
-    out["dask_over_pool"] = out["dask"]["wall_s"] / out["pool"]["wall_s"]
-    out["dask_with_start_over_pool"] = med([(w + s) / p for w, s, p in zip(dask_w, dask_start, pool_w,
-                                                                            strict=True)])
+           "workers": workers, "variants": list(variants), "summary_identical": identical, "load_average_1min": load}
+    for n in names:
+        out[n] = {"wall_s": med(walls[n]), "runs_per_s": runs / med(walls[n]), "median_run_s": med(run_s[n]),
+                  "walls_s": walls[n]}
+        if n != "pool":
+            out[n].update(start_s=med(starts[n]), starts_s=starts[n])
+            out[f"{n}_over_pool"] = out[n]["wall_s"] / out["pool"]["wall_s"]
+            out[f"{n}_with_start_over_pool"] = med([(w + s) / p for w, s, p in zip(
+                walls[n], starts[n], walls["pool"], strict=True)])
     return out
 
 
@@ -218,13 +229,15 @@ def _dask_table(results: list[dict]) -> str:
     lines = [head, "-" * len(head)]
     for r in results:
         name = f"{r['runs']} x {r['simulated_s']:g} s"
-        p, d = r["pool"], r["dask"]
+        p = r["pool"]
         lines.append(f"{name:<18}{'own pool':>12}{p['wall_s']:>10.2f}{'':>11}{p['runs_per_s']:>9.3f}"
                      f"{p['median_run_s']:>9.3f}{1.0:>8.2f}{str(r['summary_identical']):>11}")
-        lines.append(f"{'':<18}{'dask':>12}{d['wall_s']:>10.2f}{d['start_s']:>11.2f}{d['runs_per_s']:>9.3f}"
-                     f"{d['median_run_s']:>9.3f}{r['dask_over_pool']:>8.2f}")
-        lines.append(f"{'':<18}{'dask+start':>12}{d['wall_s'] + d['start_s']:>10.2f}{'':>11}{'':>9}{'':>9}"
-                     f"{r['dask_with_start_over_pool']:>8.2f}")
+        for v in r["variants"]:
+            d = r[v]
+            lines.append(f"{'':<18}{v:>12}{d['wall_s']:>10.2f}{d['start_s']:>11.2f}{d['runs_per_s']:>9.3f}"
+                         f"{d['median_run_s']:>9.3f}{r[f'{v}_over_pool']:>8.2f}")
+            lines.append(f"{'':<18}{v + '+start':>12}{d['wall_s'] + d['start_s']:>10.2f}{'':>11}{'':>9}{'':>9}"
+                         f"{r[f'{v}_with_start_over_pool']:>8.2f}")
     return "\n".join(lines)
 
 
@@ -251,13 +264,16 @@ def main() -> int:
     ap.add_argument("--short", action="store_true", help="also the 8 runs of 0.5 s of the quick benchmark")
     ap.add_argument("--dask", action="store_true",
                     help="our process pool next to a dask LocalCluster (2 workers each) instead of 1 vs 2 workers")
+    ap.add_argument("--dask-noprof", action="store_true",
+                    help="with --dask: also a LocalCluster without the workers' statistical profiler")
     ap.add_argument("--json", type=Path, help="write the results there")
     args = ap.parse_args()
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
     if args.dask:
-        results = [pool_vs_dask(args.stop, args.runs, args.reps)]
+        variants = ("dask", "dask_noprof") if args.dask_noprof else ("dask",)
+        results = [pool_vs_dask(args.stop, args.runs, args.reps, variants=variants)]
         if args.short:
-            results.append(pool_vs_dask(0.5, 8, args.reps))
+            results.append(pool_vs_dask(0.5, 8, args.reps, variants=variants))
         print(_dask_table(results))
     else:
         results = [doe_throughput(args.stop, args.runs, args.reps)]
