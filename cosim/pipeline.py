@@ -2,7 +2,10 @@
 
 Used by ``cosim run`` (:func:`run_to_folder`: results files, ``report.json``, figures) and by each
 run of a DoE (:func:`simulate` then :func:`analyse`, whose report and spectra the sweep writes into
-its run folder), so a DoE run and ``cosim run`` of the same scenario give the same analysis.
+its run folder).  Both pick the channels (:func:`pick_channels`) and the settle time
+(:func:`analysed_settle`) here, so a DoE run and ``cosim run`` of the same scenario give the same
+analysis; ``cosim run`` hands them to :func:`cosim.analysis.report.write_analysis`, which also writes
+the figures and ``report.json``.
 """
 
 from __future__ import annotations
@@ -79,17 +82,20 @@ class Analysis:
     spectra: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
 
 
-def analyse(result, settings: tuple, *, figures_dir: Path | None = None, title: str = "",
-            spectra: bool = False) -> Analysis:
-    """Micro-vibration analysis of a run's load channels.
+def analysed_settle(result, settle: float) -> float:
+    """The settle time (s) the analysis leaves out: at most half the recorded span, so that a short
+    run still gets a spectrum (the same rule for ``cosim run`` and every DoE run)."""
+    return min(settle, 0.5 * float(result.time[-1] - result.time[0]))
+
+
+def analyse(result, settings: tuple, *, spectra: bool = False) -> Analysis:
+    """Micro-vibration analysis of a run's load channels, in memory (a DoE run).
 
     Parameters
     ----------
     result : the run (what was recorded, complete or not).
     settings : ``(bands, requirement, settle_time s, channels)`` of
         :func:`cosim.analysis.report.analysis_settings`.
-    figures_dir : write one PNG per channel there.
-    title : figure title.
     spectra : also return the amplitude spectra up to the highest band edge (the DoE's overlays).
 
     Raises
@@ -103,16 +109,9 @@ def analyse(result, settings: tuple, *, figures_dir: Path | None = None, title: 
     channels = pick_channels(result.columns, result.data, wanted)
     if not channels:
         raise InputError("the run recorded no load channel (Fx, Fy, Fz, Tx, Ty, Tz) to analyse")
-    # at most half the recorded span is left out (a short run still gets a spectrum)
-    settle = min(settle, 0.5 * float(result.time[-1] - result.time[0]))
+    settle = analysed_settle(result, settle)
     time_, channels = uniform_channels(result.time, channels)  # variable step (ECCO): resample
     full = analyze(time_, channels, bands, requirement, settle)
-    if figures_dir is not None:
-        from cosim.analysis.plots import plot_channel
-
-        sel = time_ >= time_[0] + settle
-        for ch, r in channel_results(full).items():
-            plot_channel(ch, time_[sel], np.asarray(channels[ch])[sel], r, figures_dir, requirement, title)
     kept = None
     if spectra:
         f_max = max(hi for _, hi in bands) if bands else None
@@ -129,14 +128,6 @@ def can_analyse(result) -> bool:
     from cosim.analysis.report import load_channels_of
 
     return bool(load_channels_of(result.columns, result.data, None)) and len(result.time) >= MIN_SAMPLES
-
-
-def _json_default(o):
-    if isinstance(o, np.floating | np.integer):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
 
 
 @dataclass
@@ -156,7 +147,7 @@ def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bo
     so what was recorded can be looked at; a run without load channels or with fewer than 16
     samples gets a ``report.json`` with its metadata only.
     """
-    from cosim.analysis.report import analysis_settings
+    from cosim.analysis.report import analysis_settings, write_analysis
     from cosim.analysis.results import write_results
 
     out_dir = Path(out_dir)
@@ -165,11 +156,11 @@ def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bo
     meta = write_results(result, scenario, out_dir)
     report: dict = {"run": meta}
     if analysis and can_analyse(result):
-        ana = analyse(result, analysis_settings(scenario.analysis, scenario.path.parent),
-                      figures_dir=out_dir if figures else None, title=scenario.path.stem)
-        report = {"run": meta, "analysis": ana.report}
-        text = json.dumps(report, indent=2, default=_json_default)
+        bands, requirement, settle, wanted = analysis_settings(scenario.analysis, scenario.path.parent)
+        channels = pick_channels(result.columns, result.data, wanted)
+        # the analysis layer writes report.json and the figures (what analyse computes, plus files)
+        report = write_analysis(result.time, channels, out_dir, bands, requirement, analysed_settle(result, settle),
+                                figures=figures, title=scenario.path.stem, name="report.json", extra={"run": meta})
     else:
-        text = json.dumps(report, indent=2)
-    (out_dir / "report.json").write_text(text)
+        (out_dir / "report.json").write_text(json.dumps(report, indent=2))
     return FolderRun(result, meta, report)
