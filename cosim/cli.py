@@ -1,4 +1,5 @@
-"""Command line: ``cosim run | analyze`` (docs/architecture.md section 6).
+"""Command line: ``cosim run | analyze | correlate | doe | export-ssp | export-fmu`` (docs/architecture.md
+section 6): parses the arguments, calls the library and prints; no library module imports it.
 
 Bad input exits with status 2 and one line ``error: ...`` naming the file, line, unit or
 variable; a unit failure at run time writes what was recorded and exits with status 1;
@@ -40,11 +41,9 @@ def _parse_set(items: list[str]) -> dict[str, object]:
 
 def cmd_run(args) -> int:
     from cosim.analysis.records import CHANNEL_UNITS
-    from cosim.analysis.report import analysis_settings, load_channels_of, write_analysis
     from cosim.analysis.requirements import verdict_line
-    from cosim.analysis.results import write_results
-    from cosim.engine.master import run_scenario
     from cosim.model.scenario import load_scenario
+    from cosim.pipeline import run_to_folder
 
     overrides = _parse_set(args.set)
     if args.stop is not None:
@@ -63,21 +62,9 @@ def cmd_run(args) -> int:
     if args.fmu_dir:
         use_fmu_dir(sc, Path(args.fmu_dir))
     out = Path(args.output)
-    result = run_scenario(sc, progress=not args.no_progress and sc.experiment.progress)
-    meta = write_results(result, sc, out)
-    report = {"run": meta}
-    channels = load_channels_of(result.columns, result.data, None)
-    if channels and len(result.time) >= 16 and not args.no_analysis:
-        bands, requirement, settle, wanted = analysis_settings(sc.analysis, sc.path.parent)
-        if wanted:
-            channels = load_channels_of(result.columns, result.data, wanted)
-        stopped = None if result.completed else (f"the run stopped early ({result.stop_reason}) at "
-                                                 f"{result.time[-1]:.4g} s of {sc.experiment.stop:g} s")
-        report = write_analysis(result.time, channels, out, bands, requirement, settle,
-                                figures=not args.no_figures, title=sc.path.stem, name="report.json",
-                                extra={"run": meta}, not_evaluated=stopped)
-    else:
-        (out / "report.json").write_text(json.dumps(report, indent=2))
+    done = run_to_folder(sc, out, analysis=not args.no_analysis, figures=not args.no_figures,
+                         progress=not args.no_progress and sc.experiment.progress)
+    result, report, out = done.result, done.report, done.folder
     print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall, "
           f"{(result.time[-1] - result.time[0]) / max(result.wall_time, 1e-9):.2f} x real time -> {out}")
     for ch, r in report.get("analysis", {}).items():
@@ -139,7 +126,8 @@ def cmd_correlate(args) -> int:
             raise InputError(f"--bearing {args.bearing!r}: give BALLS,D_BALL/D_PITCH[,CONTACT_ANGLE_DEG], "
                              "e.g. 11,0.2,0") from None
     settings = Settings(alpha=args.false_alarm, fit_window=args.fit_window, workers=args.workers,
-                        bic_threshold=args.bic_threshold, f_max=args.f_max, bearing=geometry)
+                        scheduler=args.scheduler, bic_threshold=args.bic_threshold, f_max=args.f_max,
+                        bearing=geometry)
     t0 = time.perf_counter()
     rep = correlate(args.record, args.output, scenario=args.scenario, fmu_dir=args.fmu_dir, settings=settings,
                     figures=not args.no_figures,
@@ -160,14 +148,15 @@ def cmd_correlate(args) -> int:
 
 
 def cmd_doe(args) -> int:
-    from cosim.doe.core import run_doe
+    from cosim.doe import DoeOptions, run_doe
 
     overrides = _parse_set(args.set)
     if args.stop is not None:
         overrides["experiment.stop"] = args.stop
-    res = run_doe(args.doe, args.output, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                  retry_failed=args.retry_failed, progress=not args.no_progress, figures=not args.no_figures,
-                  fmu_dir=args.fmu_dir, overrides=overrides, timeout=args.timeout)
+    options = DoeOptions(workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                         retry_failed=args.retry_failed, progress=not args.no_progress, figures=not args.no_figures,
+                         fmu_dir=args.fmu_dir, overrides=overrides, timeout=args.timeout)
+    res = run_doe(args.doe, args.output, options)
     print(f"{Path(args.doe).name}: {res.n_runs} runs ({len(res.ran)} ran, {len(res.skipped)} done before), "
           f"{res.ok} ok, {res.failed} failed, {res.wall_time:.1f} s wall -> {res.out_dir}")
     for ch, bands in res.sensitivity.get("channels", {}).items():
@@ -262,7 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--false-alarm", type=float, default=0.01, help="family-wise false-alarm probability")
     c.add_argument("--bic-threshold", type=float, default=6.0, help="BIC drop an effect must give")
     c.add_argument("--f-max", type=float, default=500.0, help="upper frequency of the comparison (Hz)")
-    c.add_argument("--workers", type=int, default=2, help="parallel model runs")
+    c.add_argument("--workers", type=int, default=2, help="parallel model runs (local worker processes)")
+    c.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run the model runs on this dask.distributed scheduler (--workers is then ignored)")
     c.add_argument("--bearing", help="wave-generator bearing geometry BALLS,D_BALL/D_PITCH[,CONTACT_DEG] that "
                    "bounds the orders a bearing ripple may take (default 11,0.2,0)")
     c.add_argument("--no-figures", action="store_true")

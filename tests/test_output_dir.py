@@ -98,3 +98,11 @@ def test_symlink_file_and_impossible_folder_are_refused_before_the_run(tmp_path)
         OutputFolder(f)
     with pytest.raises(InputError, match="cannot create"):
         OutputFolder(f / "sub" / "out")  # its parent would be inside a file
+
+
+def test_an_error_before_anything_was_written_leaves_nothing(tmp_path):
+    out = tmp_path / "out"
+    with pytest.raises(InputError):
+        with OutputFolder(out):
+            raise InputError("a unit refused its parameters")
+    assert list(tmp_path.iterdir()) == []

@@ -76,7 +76,6 @@ from cosim.errors import InputError
 
 # The former private helper, still imported by cosim/doe/core.py (being restructured): to be ported
 # there to cosim.fmi.description.typed_start, then this alias goes.
-from cosim.fmi.description import typed_start as _typed  # noqa: F401
 
 # ECSS-E-ST-33-01C Table 4-2 (minimum uncertainty factors of the components of resistance).
 FACTORS = {

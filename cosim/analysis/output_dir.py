@@ -153,7 +153,9 @@ class OutputFolder:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
-            if self.final is None and self.path.exists():
+            if self.final is None and self.path.exists() and [p.name for p in self.path.iterdir()] == [MARKER]:
+                shutil.rmtree(self.path, ignore_errors=True)  # nothing was written: nothing to keep
+            elif self.final is None and self.path.exists():
                 # an error while writing: keep what was written, marked, where it cannot pass for a result
                 (self.path / MARKER).write_text(f"writing the results failed: {exc_type.__name__ if exc_type else '?'}"
                                                 f": {exc}\n")
