@@ -61,8 +61,7 @@ def cmd_run(args) -> int:
         sc = load_scenario(path, overrides)
     if args.fmu_dir:
         use_fmu_dir(sc, Path(args.fmu_dir))
-    out = Path(args.output)
-    done = run_to_folder(sc, out, analysis=not args.no_analysis, figures=not args.no_figures,
+    done = run_to_folder(sc, args.output, analysis=not args.no_analysis, figures=not args.no_figures,
                          progress=not args.no_progress and sc.experiment.progress)
     result, report, out = done.result, done.report, done.folder
     print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall, "
@@ -215,9 +214,21 @@ def _add_export_options(e) -> None:
                    help="keep pythonfmu binaries as built (non-Python hosts then need LD_PRELOAD of libpython)")
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("cosim")
+    except PackageNotFoundError:  # run from a checkout that is not installed
+        from cosim import __version__
+
+        return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cosim", description="SADA micro-vibration co-simulation platform")
     p.add_argument("--debug", action="store_true", help="show Python tracebacks")
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="run a scenario and write results.csv, report.json, figures")

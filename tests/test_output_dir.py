@@ -106,3 +106,13 @@ def test_an_error_before_anything_was_written_leaves_nothing(tmp_path):
         with OutputFolder(out):
             raise InputError("a unit refused its parameters")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_current_folder_or_a_parent_is_refused(tmp_path, monkeypatch):
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    for bad in (".", "..", str(work), "sub/.."):
+        with pytest.raises(InputError, match="current folder"):
+            OutputFolder(bad)
+    OutputFolder("sub")  # a folder of its own is fine

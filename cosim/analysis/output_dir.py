@@ -63,13 +63,16 @@ class OutputFolder:
     def __init__(self, path: str | Path, replace_complete: bool = False):
         if path is None or str(path).strip() == "":
             raise InputError("the output folder is empty (-o \"\"): name a folder")
-        self.target = Path(path)
+        self.target = Path(os.path.abspath(path))  # "a/./b/.." -> "a": the folder that will be replaced
+        if Path.cwd().is_relative_to(self.target) or self.target.parent == self.target:
+            raise InputError("the output folder is the current folder or one of its parents: name a folder "
+                             "of its own (it is replaced as a whole)", file=str(path))
         if self.target.is_symlink():
             raise InputError("the output folder is a symbolic link: refused (its target would be overwritten)",
                              file=str(self.target))
         if self.target.exists() and not self.target.is_dir():
             raise InputError("the output path exists and is not a folder", file=str(self.target))
-        self.parent = self.target.absolute().parent
+        self.parent = self.target.parent
         try:
             self.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -77,7 +80,7 @@ class OutputFolder:
         if not os.access(self.parent, os.W_OK | os.X_OK):
             raise InputError("the folder of the output is not writable", file=str(self.parent))
         self.replace_complete = replace_complete
-        self.name = self.target.absolute().name
+        self.name = self.target.name
         self.path = self.parent / f"{self.name}.running-{os.getpid()}"
         self.final: Path | None = None
         self._lock_fd: int | None = None
