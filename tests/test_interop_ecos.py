@@ -57,7 +57,10 @@ def _ecospy_run(ssp_or_fmu, n_steps, identifiers, parameter_set=PARAMETER_SET, f
 
 
 def _jacobi(scenario, fmus, stop):
-    return load_with_fmus(scenario, fmus, {"experiment.stop": stop, "experiment.algorithm": "jacobi"})
+    # from rest: the documented bounds of the engines' difference were measured from rest (a steady
+    # start places rotor and flexspline at the first step, which a one-step delay turns into a jolt)
+    return load_with_fmus(scenario, fmus, {"experiment.stop": stop, "experiment.algorithm": "jacobi",
+                                           "experiment.initial_state": "rest"})
 
 
 @pytest.mark.parametrize("scenario", ["motor_fixed_load_microstep.toml", "breadboard.toml"])
