@@ -5,7 +5,8 @@
 
 Checks out ``REV`` (a commit, default ``HEAD~1``) into a temporary git worktree and, in the same run,
 runs each scenario below under every algorithm with the CLI of both trees (``cosim run S --algorithm
-A --stop T --no-figures``), from the same built FMUs (``build/fmus`` of this checkout). Every number
+A --stop T --no-figures``), each on the FMUs built from its own ``fmus_src/`` (the third-party FMUs
+of ``build/third_party`` are shared). Every number
 of ``results.csv`` and of ``report.json`` (bands, lines, verdicts) must be identical: the script
 compares the SHA-256 of ``results.csv`` and the canonical JSON of the report with the run's wall
 times and paths removed. Exit status 1 if anything differs.
@@ -46,9 +47,15 @@ def _strip(obj, tree: str):
     return obj
 
 
-def collect(tree: Path, stop: float, out: Path, scenarios=SCENARIOS) -> dict[str, dict[str, str]]:
-    """Run every scenario x algorithm with the CLI of ``tree``; digest of each run's outputs."""
+def collect(tree: Path, stop: float, out: Path, scenarios=SCENARIOS, sets: tuple[str, ...] = ()
+            ) -> dict[str, dict[str, str]]:
+    """Build ``tree``'s FMUs from its own ``fmus_src/``, then run every scenario x algorithm with its
+    CLI on them; digest of each run's outputs.  ``sets``: ``--set`` options of these runs."""
     env = dict(os.environ, PYTHONPATH=str(tree))
+    fmus = out / "fmus"
+    subprocess.run([sys.executable, "build_fmus.py", "--out", str(fmus)], cwd=tree, env=env, check=True,
+                   capture_output=True)
+    extra = ["--fmu-dir", str(fmus)] + [a for kv in sets for a in ("--set", kv)]
     digests: dict[str, dict[str, str]] = {}
     for sc in scenarios:
         for alg in ALGORITHMS:
@@ -56,7 +63,7 @@ def collect(tree: Path, stop: float, out: Path, scenarios=SCENARIOS) -> dict[str
             d = out / f"{Path(sc).stem}_{alg}"
             cmd = [sys.executable, "-c", "import sys; from cosim.cli import main; sys.exit(main(sys.argv[1:]))",
                    "run", str(tree / sc), "-o", str(d), "--algorithm", alg, "--stop", str(stop), "--no-figures",
-                   "--no-progress"]
+                   "--no-progress", *extra]
             p = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
             if p.returncode != 0:
                 digests[key] = {"error": (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]}
@@ -77,6 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results-only", action="store_true",
                     help="compare results.csv only (for a change that alters the report on purpose)")
     ap.add_argument("--scenario", action="append", help="only this scenario (repeatable; default: all six)")
+    ap.add_argument("--after-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a --set for the runs of this checkout only (an option the older one does not know, "
+                         "e.g. experiment.initial_state=rest to compare a new default with the old behaviour)")
     args = ap.parse_args(argv)
     if not (ROOT / "build" / "fmus").is_dir() or not (ROOT / "build" / "third_party").is_dir():
         sys.exit("build the FMUs first: python3 build_fmus.py && python3 third_party/build_third_party.py")
@@ -88,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         (old / "build").symlink_to(ROOT / "build")  # the same FMUs (ours and the third-party ones)
         chosen = tuple(args.scenario) if args.scenario else SCENARIOS
         before = collect(old, args.stop, tmp / "out_before", chosen)
-        after = collect(ROOT, args.stop, tmp / "out_after", chosen)
+        after = collect(ROOT, args.stop, tmp / "out_after", chosen, tuple(args.after_set))
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=ROOT, capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)

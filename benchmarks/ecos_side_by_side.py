@@ -44,7 +44,7 @@ def _ecos(ssp: Path, stop: float, h: float) -> float:
 
 
 def compare(stop: float, reps: int, scenarios=("breadboard.toml", "septa24_flight_microstep.toml")) -> dict:
-    from cosim.interop.ssp import export_ssp
+    from cosim.interop.ssp_export import export_ssp
     from cosim.model.scenario import load_scenario
 
     out: dict = {"available": True, "step_s": 1e-4, "simulated_s": stop}

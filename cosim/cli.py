@@ -185,7 +185,7 @@ def _export_scenario(args):
 
 
 def cmd_export_ssp(args) -> int:
-    from cosim.interop.ssp import export_ssp
+    from cosim.interop.ssp_export import export_ssp
 
     sc = _export_scenario(args)
     out = export_ssp(sc, args.output, shim=not args.no_shim)

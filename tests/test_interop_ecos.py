@@ -27,7 +27,8 @@ from interop_support import (
 )
 
 from cosim.engine.master import run_scenario
-from cosim.interop.ssp import PARAMETER_SET, export_ssp
+from cosim.interop.ssp import PARAMETER_SET
+from cosim.interop.ssp_export import export_ssp
 
 _why = ecos_unavailable()
 pytestmark = pytest.mark.skipif(_why is not None, reason=f"Ecos cannot run here: {_why}")

@@ -16,7 +16,8 @@ from lxml import etree
 from cosim.cli import main
 from cosim.engine.master import run_scenario
 from cosim.errors import InputError
-from cosim.interop.ssp import ANNOTATION_TYPE, NS, PARAMETER_SET, export_ssp, load_ssp
+from cosim.interop.ssp import ANNOTATION_TYPE, NS, PARAMETER_SET, load_ssp
+from cosim.interop.ssp_export import export_ssp
 
 STOP = 0.05
 

@@ -1,6 +1,6 @@
 """SSP 1.0 export and import of scenarios (docs/architecture.md sections 5-7, docs/interoperability.md).
 
-Export (:func:`export_ssp`) writes one ``.ssp`` archive::
+Export (:func:`cosim.interop.ssp_export.export_ssp`) writes one ``.ssp`` archive::
 
     SystemStructure.ssd        components, connectors (type, unit), connections (linear
                                transformations), units, default experiment + master annotation
@@ -36,14 +36,13 @@ import math
 import shutil
 import stat
 import tempfile
-import warnings
 import zipfile
 from pathlib import Path, PurePosixPath
 
 from lxml import etree
 
 from cosim.errors import InputError
-from cosim.model.ports import attach_bonds, bond_declarations, classify, declared_ports, parse_port_maps, unit_ports
+from cosim.model.ports import attach_bonds, classify, parse_port_maps, unit_ports
 from cosim.model.scenario import ALGORITHMS, EXTRAPOLATIONS, Connection, Experiment, Scenario, UnitSpec, apply_overrides
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
@@ -59,214 +58,15 @@ SSV_TYPE = "application/x-ssp-parameter-set"
 SSV_FILE = "resources/parameters.ssv"
 
 # Experiment fields written as attributes of <sada:Master> (all but order and rates).
-_EXP_FIELDS = [f for f in dataclasses.fields(Experiment) if f.name not in ("order", "rates")]
+EXP_FIELDS = [f for f in dataclasses.fields(Experiment) if f.name not in ("order", "rates")]
 
 _SSP_MAX_BYTES = 2 * 1024 * 1024 * 1024
 _SSP_MAX_ENTRIES = 20000
 
 
-def _q(ns: str, tag: str) -> str:
+def qname(ns: str, tag: str) -> str:
+    """Clark notation ``{namespace}tag`` of a tag in one of the namespaces of :data:`NS`."""
     return f"{{{NS[ns]}}}{tag}"
-
-
-def _num(x: float) -> str:
-    """Shortest text that reads back as the same double."""
-    return repr(float(x))
-
-
-def _value_text(vtype: str, value) -> str:
-    if vtype == "Real":
-        return _num(value)
-    if vtype == "Integer":
-        return str(int(value))
-    if vtype == "Boolean":
-        return "true" if value else "false"
-    return str(value)
-
-
-# --- export ---------------------------------------------------------------------------------
-def export_ssp(sc: Scenario, out: str | Path, shim: bool = True) -> Path:
-    """Write scenario ``sc`` as an SSP 1.0 archive ``out``; return its path.
-
-    ``shim``: give pythonfmu FMUs the libpython shim so that non-Python hosts load them
-    (cosim.interop.pyshim; needs gcc; without it a warning is issued and the FMUs are copied as they are).
-    """
-    from cosim.fmi.unit import Unit
-    from cosim.interop.pyshim import ShimError, read_entries, shim_entries, write_entries
-
-    out = Path(out)
-    if out.suffix.lower() != ".ssp":
-        raise InputError("the SSP file name must end in .ssp", file=str(out))
-    units: dict[str, Unit] = {}
-    for name, spec in sc.units.items():
-        if not spec.fmu.is_file():
-            raise InputError(f"units.{name}: FMU {spec.fmu} not found", file=str(sc.path))
-        units[name] = Unit(name, spec.fmu)
-
-    # resources: one archive entry per distinct FMU file
-    resource_of: dict[Path, str] = {}
-    used_names: set[str] = set()
-    files: dict[str, bytes] = {}
-    for spec in sc.units.values():
-        src = spec.fmu.resolve()
-        if src in resource_of:
-            continue
-        base = src.stem
-        cand, n = f"resources/{base}.fmu", 1
-        while cand in used_names:
-            n += 1
-            cand = f"resources/{base}_{n}.fmu"
-        used_names.add(cand)
-        resource_of[src] = cand
-        entries = read_entries(src)
-        if shim:
-            try:
-                entries = shim_entries(entries)
-            except ShimError as exc:
-                warnings.warn(f"{src.name}: exported without the libpython shim ({exc}); non-Python hosts "
-                              "need LD_PRELOAD of libpython (python -m cosim.interop.ecos_launcher)", stacklevel=2)
-                shim = False
-        files[cand] = write_entries(entries)
-
-    root = etree.Element(_q("ssd", "SystemStructureDescription"), nsmap=NSMAP_SSD)
-    root.set("version", "1.0")
-    title = str(sc.raw.get("title") or sc.path.stem)
-    root.set("name", sc.path.stem)
-    root.set("description", title)
-    root.set("generationTool", "cosim (SADA co-simulation platform)")
-    system = etree.SubElement(root, _q("ssd", "System"), name="SADA", description=title)
-    bindings = etree.SubElement(system, _q("ssd", "ParameterBindings"))
-    etree.SubElement(bindings, _q("ssd", "ParameterBinding"), type=SSV_TYPE, source=SSV_FILE)
-    elements = etree.SubElement(system, _q("ssd", "Elements"))
-    used_units: dict[str, object] = {}
-    system_params = []  # (qualified name, type, value, unit)
-    for name, spec in sc.units.items():
-        u = units[name]
-        comp = etree.SubElement(elements, _q("ssd", "Component"), name=name, type=FMU_TYPE,
-                                source=resource_of[spec.fmu.resolve()])
-        conns = etree.SubElement(comp, _q("ssd", "Connectors"))
-        defs = {d.name: d for d in (u.md.unitDefinitions or [])}
-        for v in u.variables.values():
-            if v.causality not in ("input", "output", "parameter", "calculatedParameter"):
-                continue
-            if v.type not in ("Real", "Integer", "Boolean", "String"):
-                continue
-            c = etree.SubElement(conns, _q("ssd", "Connector"), name=v.name, kind=v.causality)
-            if v.description:
-                c.set("description", v.description)
-            t = etree.SubElement(c, _q("ssc", v.type))
-            if v.type == "Real" and v.unit:
-                t.set("unit", v.unit)
-                if v.unit in defs:
-                    used_units.setdefault(v.unit, defs[v.unit])
-        if spec.parameters:
-            comp_bind = etree.SubElement(comp, _q("ssd", "ParameterBindings"))
-            pb = etree.SubElement(comp_bind, _q("ssd", "ParameterBinding"), type=SSV_TYPE)
-            pv = etree.SubElement(pb, _q("ssd", "ParameterValues"))
-            pset = _parameter_set(pv, PARAMETER_SET)
-            params = etree.SubElement(pset, _q("ssv", "Parameters"))
-            for p, value in spec.parameters.items():
-                v = u.var(p)
-                _parameter(params, p, v.type, value, v.unit)
-                system_params.append((f"{name}.{p}", v.type, value, v.unit))
-    connections = etree.SubElement(system, _q("ssd", "Connections"))
-    for c in sc.connections:
-        e = etree.SubElement(connections, _q("ssd", "Connection"), startElement=c.src_unit,
-                             startConnector=c.src_var, endElement=c.dst_unit, endConnector=c.dst_var)
-        if c.factor != 1.0 or c.offset != 0.0:
-            etree.SubElement(e, _q("ssc", "LinearTransformation"), factor=_num(c.factor), offset=_num(c.offset))
-    if not len(connections):
-        system.remove(connections)
-
-    if used_units:
-        units_el = etree.SubElement(root, _q("ssd", "Units"))
-        for uname in sorted(used_units):
-            d = used_units[uname]
-            ue = etree.SubElement(units_el, _q("ssc", "Unit"), name=uname)
-            bu = d.baseUnit
-            attrib = {}
-            for k in ("kg", "m", "s", "A", "K", "mol", "cd", "rad"):
-                val = int(getattr(bu, k, 0) or 0) if bu is not None else 0
-                if val:
-                    attrib[k] = str(val)
-            if bu is not None and float(getattr(bu, "factor", 1.0)) != 1.0:
-                attrib["factor"] = _num(bu.factor)
-            if bu is not None and float(getattr(bu, "offset", 0.0)) != 0.0:
-                attrib["offset"] = _num(bu.offset)
-            etree.SubElement(ue, _q("ssc", "BaseUnit"), **attrib)
-
-    exp = sc.experiment
-    de = etree.SubElement(root, _q("ssd", "DefaultExperiment"), startTime=_num(exp.start), stopTime=_num(exp.stop))
-    ann = etree.SubElement(etree.SubElement(de, _q("ssd", "Annotations")), _q("ssc", "Annotation"),
-                           type=ANNOTATION_TYPE)
-    master = etree.SubElement(ann, _q("sada", "Master"), nsmap={"sada": SADA_NS})
-    for f in _EXP_FIELDS:
-        value = getattr(exp, f.name)
-        if f.name in ("start", "stop"):
-            continue
-        master.set(f.name, _value_text("Boolean", value) if isinstance(value, bool)
-                   else (_num(value) if isinstance(value, float) else str(value)))
-    if exp.order:
-        order = etree.SubElement(master, _q("sada", "Order"))
-        for n in exp.order:
-            etree.SubElement(order, _q("sada", "Element"), name=n)
-    for n, m in exp.rates.items():
-        etree.SubElement(master, _q("sada", "Rate"), element=n, multiple=str(int(m)))
-    rec = etree.SubElement(master, _q("sada", "Record"), decimation=str(sc.decimation))
-    if sc.record is not None:
-        rec.set("all", "false")
-        for r in sc.record:
-            etree.SubElement(rec, _q("sada", "Variable"), name=r)
-    analysis = dict(sc.analysis)
-    if analysis.get("requirement"):
-        req = (sc.path.parent / analysis["requirement"]).resolve()
-        if not req.is_file():
-            raise InputError(f"analysis.requirement: file {req} not found", file=str(sc.path),
-                             line=sc.line_of("analysis", "requirement"))
-        entry = f"resources/analysis/{req.name}"
-        files[entry] = req.read_bytes()
-        analysis["requirement"] = entry
-    if analysis:
-        a = etree.SubElement(master, _q("sada", "Analysis"), encoding="application/json")
-        a.text = json.dumps(analysis, sort_keys=True)
-    # SSP has no port or bond concept: the port maps and the bonds travel in the annotation (the
-    # connections themselves are ordinary SSP connections, so other tools run the same system)
-    ports = sc.ports or {n: unit_ports(n, {}) for n in sc.units}
-    bonds = {"ports": declared_ports(ports), "bonds": bond_declarations(sc.connections, ports)}
-    if bonds["ports"] or bonds["bonds"]:
-        b = etree.SubElement(master, _q("sada", "Bonds"), encoding="application/json")
-        b.text = json.dumps(bonds, sort_keys=True)
-
-    ssv = etree.Element(_q("ssv", "ParameterSet"), nsmap={"ssv": SSV_NS}, version="1.0", name=PARAMETER_SET)
-    params = etree.SubElement(ssv, _q("ssv", "Parameters"))
-    for qname, vtype, value, unit in system_params:
-        _parameter(params, qname, vtype, value, unit)
-    files[SSV_FILE] = etree.tostring(ssv, xml_declaration=True, encoding="UTF-8", pretty_print=True)
-    files["SystemStructure.ssd"] = etree.tostring(root, xml_declaration=True, encoding="UTF-8", pretty_print=True)
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".part")
-    with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
-        for entry in ["SystemStructure.ssd"] + sorted(k for k in files if k != "SystemStructure.ssd"):
-            info = zipfile.ZipInfo(entry, date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_STORED if entry.endswith(".fmu") else zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, files[entry])
-    tmp.replace(out)
-    return out
-
-
-def _parameter_set(parent, name: str):
-    return etree.SubElement(parent, _q("ssv", "ParameterSet"), version="1.0", name=name)
-
-
-def _parameter(params, name: str, vtype: str, value, unit: str | None) -> None:
-    p = etree.SubElement(params, _q("ssv", "Parameter"), name=name)
-    if vtype not in ("Real", "Integer", "Boolean", "String"):
-        raise InputError(f"parameter {name!r}: type {vtype} cannot be written to SSP")
-    t = etree.SubElement(p, _q("ssv", vtype), value=_value_text(vtype, value))
-    if vtype == "Real" and unit:
-        t.set("unit", unit)
 
 
 # --- import ---------------------------------------------------------------------------------
@@ -499,7 +299,7 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
             if a.get("type") == ANNOTATION_TYPE:
                 master = a.find("sada:Master", NS)
     if master is not None:
-        for f in _EXP_FIELDS:
+        for f in EXP_FIELDS:
             text = master.get(f.name)
             if text is None or f.name in ("start", "stop"):
                 continue
