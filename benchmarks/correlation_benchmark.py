@@ -154,9 +154,10 @@ def truth(case: dict) -> dict[str, dict]:
     return out
 
 
-NOMINAL = {"motor.detent_torque": 0.01, "hd.stiffness": 1.4e4, "hd.structural_damping": 5.0}
+NOMINAL = {"motor.detent_torque": 0.01, "hd.stiffness": 1.4e4, "hd.structural_damping": 5.0,
+           "motor.torque_constant": 0.6}
 UPDATE_KEYS = {"detent_torque": "motor.detent_torque", "stiffness": "hd.stiffness",
-               "structural_damping": "hd.structural_damping"}
+               "structural_damping": "hd.structural_damping", "torque_constant": "motor.torque_constant"}
 
 
 def true_hardware(case: dict, parameter: str) -> float | None:
@@ -266,7 +267,13 @@ def table(scores: list[dict]) -> str:
               "- parameter updates made: " + (", ".join(f"#{s['index']} {'+'.join(s['updates'])}" for s in scores
                                                           if s["updates"]) or "none"),
               f"- parameter updates that moved toward the hardware's true value: {sum(c['closer'] for c in ups)} of "
-              f"{len(ups)}; true value inside the interval: {sum(c['covered'] for c in ups)} of {len(ups)}",
+              f"{len(ups)}; true value inside the interval: {sum(c['covered'] for c in ups)} of {len(ups)}; false "
+              f"(moved away from the true value, which its interval misses): "
+              f"{sum(not c['closer'] and not c['covered'] for c in ups)}",
+              "- parameter updates by parameter (after / true): " + (", ".join(
+                  f"#{s['index']} {c['parameter']} {c['after'] / c['true']:.3g}x "
+                  f"(before {c['before'] / c['true']:.3g}x)"
+                  for s in scores for c in s["update_checks"]) or "none"),
               f"- median log-spectral distance before -> after: {np.median([s['lsd_db'][0] for s in scores]):.2f} -> "
               f"{np.median([s['lsd_db'][1] for s in scores]):.2f} dB; records where it got worse: "
               f"{sum(s['lsd_db'][1] > s['lsd_db'][0] + 0.25 for s in scores)}"]

@@ -106,3 +106,63 @@ def test_catalogue_labels_are_unique_and_harmonic_orders_follow_the_coil_symmetr
     labels = [e.label() for e in catalogue()]
     assert len(labels) == len(set(labels))
     assert harmonic_orders(3) == (4,) and harmonic_orders(5) == (4,) and harmonic_orders(4) == (3, 5)
+
+
+def _linear_transfer(rng, n_lines=8, noise=1.0):
+    """Weighted residuals of a linearised transfer: 3 parameters (ln scale), delay, unit-variance noise."""
+    freqs = np.linspace(40.0, 400.0, n_lines)
+    w = np.full(n_lines, 30.0)  # lines at 3 % model-form floor
+    jac = np.column_stack([np.concatenate([w * rng.normal(0, 1.5, n_lines), w * rng.normal(0, 1.0, n_lines)])
+                           for _ in range(3)])
+    from cosim.correlation.identify import delay_column
+
+    return freqs, jac, delay_column(freqs, w), noise
+
+
+def test_identification_recovers_the_parameters_that_pay_and_leaves_the_others():
+    """Two parameters truly off (ln 0.15 and -0.12), one not: the subset chosen by BIC is the two,
+    each within 3 of its standard errors of the truth, over 50 draws in at least 45."""
+    from cosim.correlation.identify import best_subset
+
+    rng = np.random.default_rng(7)
+    good = 0
+    for _ in range(50):
+        freqs, jac, dcol, noise = _linear_transfer(rng)
+        truth = np.array([0.15, -0.12, 0.0])
+        r0 = -(jac @ truth + dcol * 0.05) + rng.normal(0, noise, len(dcol))
+        lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
+        base, best = best_subset(jac, r0, dcol, lo, hi)
+        if best.subset == (0, 1):
+            err = np.abs(best.x - truth[:2]) / np.sqrt(np.diag(best.cov))
+            good += bool(np.all(err < 3.0))
+    assert good >= 45
+
+
+def test_identification_of_a_nominal_record_changes_nothing():
+    """Nothing off nominal: no subset pays the BIC threshold (6) in at least 95 % of 100 draws."""
+    from cosim.correlation.identify import best_subset
+
+    rng = np.random.default_rng(8)
+    false = 0
+    for _ in range(100):
+        freqs, jac, dcol, noise = _linear_transfer(rng)
+        r0 = -dcol * 0.03 + rng.normal(0, noise, len(dcol))
+        lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
+        base, best = best_subset(jac, r0, dcol, lo, hi)
+        false += bool(best.subset) and best.bic - base.bic <= -6.0
+    assert false <= 5
+
+
+def test_identification_is_robust_to_a_line_an_effect_moves():
+    """One line's amplitude moved by an undeclared effect (+60 %, 20 expected errors): the robust fit's
+    parameters stay within 3 standard errors of the truth."""
+    from cosim.correlation.identify import fit_subset
+
+    rng = np.random.default_rng(9)
+    freqs, jac, dcol, noise = _linear_transfer(rng, n_lines=10)
+    truth = np.array([0.1, -0.1, 0.05])
+    r0 = -(jac @ truth) + rng.normal(0, noise, len(dcol))
+    r0[3] += 30.0 * math.log(1.6)
+    lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
+    f = fit_subset(jac, r0, dcol, (0, 1, 2), lo, hi)
+    assert np.all(np.abs(f.x - truth) < 3 * np.sqrt(np.diag(f.cov)))

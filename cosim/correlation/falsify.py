@@ -104,10 +104,11 @@ def phase_lock_reason(ctx: Correlator, prop: Proposal, before: Evaluation, min_c
     return None
 
 
-def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, nrmse_test: bool = True
-                        ) -> str | None:
+def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, nrmse_test: bool = True,
+                        band_test: bool = True) -> str | None:
     """None if no whole-record error gets worse (the NRMSE only where ``nrmse_test``:
-    :attr:`cosim.correlation.effects.Effect.nrmse_test`)."""
+    :attr:`cosim.correlation.effects.Effect.nrmse_test`; the bands' rms only where ``band_test``,
+    see :func:`band_error_reason` for the test of a parameter correction)."""
     from cosim.correlation.report import errors
 
     eb = errors(ctx, before)[ctx.primary]
@@ -117,6 +118,8 @@ def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, 
                 f"{ea['log_spectral_distance_db']:.2f} dB)")
     if nrmse_test and ea["nrmse"] > eb["nrmse"] * (1 + NRMSE_TOLERANCE):
         return f"the whole-record NRMSE gets worse ({eb['nrmse']:.3f} -> {ea['nrmse']:.3f})"
+    if not band_test:
+        return None
     total = sum(eb["band_record_power"])
     for (lo, hi), b, a, pd, pb, pa in zip(ea["bands_hz"], eb["band_rms_error_db"], ea["band_rms_error_db"],
                                           eb["band_record_power"], eb["band_model_power"], ea["band_model_power"],
@@ -126,4 +129,29 @@ def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, 
         material = abs(pa - pd) - abs(pb - pd) > BAND_MATERIAL * total
         if (abs(a) > abs(b) + BAND_TOLERANCE_DB or flip) and material:
             return f"the [{lo:g}:{hi:g}] Hz band rms error gets worse ({b:+.1f} -> {a:+.1f} dB)"
+    return None
+
+
+def band_error_reason(ctx: Correlator, before: Evaluation, after: Evaluation) -> str | None:
+    """None if the error power ``|model - record|^2`` (aligned time series) grows in no band by more than
+    ``BAND_TOLERANCE_DB`` and ``BAND_MATERIAL`` of the record's power.
+
+    The test of a correction of nominal parameters: the band-rms test of :func:`whole_record_reason`
+    compares powers, and a model that still lacks a record's line (an effect not yet fitted) looks
+    worse there whenever a correct update lowers a neighbouring line it does predict.  The error
+    power is what a correction must not increase.
+    """
+    from cosim.analysis.spectra import DEFAULT_BANDS, power_spectral_density
+
+    d = ctx.meas_full[ctx.primary]
+    fp, pd = power_spectral_density(d, ctx.fs, resolution=0.5)
+    _, eb = power_spectral_density(before.model[ctx.primary] - d, ctx.fs, resolution=0.5)
+    _, ea = power_spectral_density(after.model[ctx.primary] - d, ctx.fs, resolution=0.5)
+    total = float(pd[ctx.in_band(fp)].sum())
+    for lo, hi in DEFAULT_BANDS:
+        sel = (fp >= lo) & (fp < min(hi, 0.4 * ctx.fs))
+        b, a = float(eb[sel].sum()), float(ea[sel].sum())
+        if a > b * 10 ** (BAND_TOLERANCE_DB / 10) and a - b > BAND_MATERIAL * total:
+            return (f"the [{lo:g}:{hi:g}] Hz band's error power grows ({10 * np.log10(b / total + 1e-30):+.1f} -> "
+                    f"{10 * np.log10(a / total + 1e-30):+.1f} dB of the record's power)")
     return None

@@ -32,6 +32,7 @@ from cosim.analysis.records import Record
 from cosim.correlation import criteria, falsify
 from cosim.correlation.effects import BearingGeometry, DriveFrequencies, Effect, Fit, Proposal, catalogue
 from cosim.correlation.fit import transfer_error
+from cosim.correlation.identify import HardwareIdentification, Identification
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
 from cosim.correlation.residual import Evaluation, Window
 from cosim.correlation.runner import ModelRunner
@@ -57,6 +58,7 @@ class Settings:
     held_out_ratio : share of its fit-window improvement a candidate must show on the held-out part.
     min_phase_coherence : coherence across segments of a locked effect's residual lines.
     bearing : wave-generator bearing geometry (orders a bearing ripple may take).
+    identify : identify the hardware's nominal parameters (:mod:`.identify`) before the effect search.
     """
 
     alpha: float = 0.01
@@ -72,6 +74,7 @@ class Settings:
     min_phase_coherence: float = 0.8
     max_verified: int = 6
     bearing: BearingGeometry = field(default_factory=BearingGeometry)
+    identify: bool = True
 
 
 @dataclass
@@ -132,6 +135,7 @@ class Correlator:
         self.transfer_eps = 0.03
         self.delay = 0.0
         self.accepted: list[Accepted] = []
+        self.identified: list[Identification] = []
         self.rejected: list[dict] = []
         self.notes: list[str] = []
         self.log: list[str] = []
@@ -344,6 +348,12 @@ class Correlator:
         self.baseline = cur
         self.say(f"baseline model aligned with delay {self.delay * 1e3:.3f} ms; fit window "
                         f"{self.fit_n / self.fs:.2f} s, held out {(len(self.t_full) - self.fit_n) / self.fs:.2f} s")
+        if s.identify:
+            # the transfer from every effect to Tz depends on these: identify them before any effect is fitted
+            cur, ident = HardwareIdentification().run(self, cur)
+            if ident is not None:
+                self.identified.append(ident)
+                self.delay = cur.delay
         # the model's gain error on the strong lines it does predict (not the residual lines it misses)
         missing = [r["freq_hz"] for r in self.residual_lines(cur)]
         strong = [f for f in self.strong_lines(count=16) if all(abs(f - g) > self.tol_hz for g in missing)]

@@ -1,0 +1,296 @@
+"""Hardware identification: the nominal parameters that shape the transfer, fitted before any effect.
+
+Real hardware is off its datasheet (torque constant, flexspline stiffness, detent, damping).  Those
+parameters move the rotor's magnetic-stiffness resonance and the output-body resonance, and with
+them the gain and phase of the transfer from every effect to Tz.  An effect fitted through a wrong
+transfer comes out with the wrong size or sign (docs/correlation.md, Benchmark).  So the loop first
+identifies them, from evidence the nominal model already predicts:
+
+- **evidence**: the strong record lines that are drive orders and that the nominal model produces
+  too (both at least 10 times the floor).  Per line the complex ratio model / record gives two
+  residuals, ``ln|m/d|`` and ``arg(m/d)`` (rad), weighted by the line's signal-to-noise; a residual
+  delay ``tau`` of the facility chain (phase ``-2 pi f tau``) is a nuisance parameter of every fit.
+- **fit**: one sensitivity run per parameter (a step in its logarithm) gives the Jacobian; every
+  subset of the parameters is fitted by bounded robust least squares (``soft_l1``: a line that an
+  undeclared effect moves is an outlier of the transfer, it must not drag the parameters), each
+  within its physical bounds (datasheet spread, :data:`HARDWARE`), and the subset with the lowest
+  Bayesian information criterion is kept (a parameter enters only when the record pays for it).
+  Chord steps with the same Jacobian refine it.
+- **falsify**: like an effect (:mod:`cosim.correlation.falsify`): no value on a bound, the verified
+  BIC drop (full-length run, aligned anew) beyond the threshold, the held-out part explains at least
+  ``held_out_ratio`` of the share the fit window explains, and the whole-record errors do not get
+  worse.  The result is reported as ``parameter_updates`` with 95 % intervals (multiplicative:
+  the fit is in log-parameters; Student's t for the residual's degrees of freedom).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import optimize, stats
+
+from cosim.correlation import criteria, falsify
+
+if TYPE_CHECKING:
+    from cosim.correlation.loop import Correlator
+    from cosim.correlation.residual import Evaluation
+
+ROBUST_SCALE = 3.0   # soft_l1 scale of the weighted residuals: 3 expected errors (beyond it a line is an outlier)
+MODEL_FLOOR = 0.03   # relative error of a line below which the weight saturates (model form)
+MIN_LINES = 3        # lines the evidence needs (6 residuals for up to 4 parameters + delay)
+MAX_LINES = 12
+SUBSET_MARGIN = 2.0  # BIC a parameter must add to enter the subset
+
+
+@dataclass(frozen=True)
+class HardwareParameter:
+    """A nominal parameter identified from the record.
+
+    Attributes
+    ----------
+    role, name : unit role and parameter name.
+    bounds : factors on the nominal value (physical range: the datasheet spread, see :data:`HARDWARE`).
+    step : step of the sensitivity run in ln(value).
+    why : what the bounds rest on (report).
+    """
+
+    role: str
+    name: str
+    bounds: tuple[float, float]
+    step: float
+    why: str
+
+
+# the datasheet (scenarios/params/septa24_nominal.toml) gives 1-sigma spreads: Km 5 %, stiffness 10 %, detent 20 %;
+# bounds are wide enough for a unit that passed its acceptance test, no wider
+HARDWARE = (
+    HardwareParameter("motor", "torque_constant", (0.7, 1.3), math.log(1.05),
+                      "torque constant: sets the rotor's magnetic stiffness Km I Nr (+-30 %: 6 sigma of 5 %)"),
+    HardwareParameter("hd", "stiffness", (0.7, 1.3), math.log(1.05),
+                      "flexspline stiffness: sets the output-body resonance (+-30 %: 3 sigma of 10 %)"),
+    HardwareParameter("hd", "structural_damping", (0.5, 2.0), math.log(1.25),
+                      "flexspline damping: not on the datasheet, a factor 2 either way"),
+    HardwareParameter("motor", "detent_torque", (0.4, 1.6), math.log(1.05),
+                      "detent amplitude: the full-step line's source (+-60 %: 3 sigma of 20 %)"),
+)
+
+
+@dataclass
+class SubsetFit:
+    """A bounded robust fit of some parameters (indices ``subset``) plus the delay nuisance."""
+
+    subset: tuple[int, ...]
+    x: np.ndarray            # ln(value / current value) of the subset's parameters
+    tau: float               # s, residual delay
+    resid: np.ndarray        # weighted residuals after the fit (linearised)
+    bic: float
+    cov: np.ndarray          # covariance of x (statistical, from the weighted Jacobian)
+    dof: int
+    on_bound: bool = False
+
+
+def delay_column(freqs: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Jacobian column of the delay nuisance: ``arg`` of the model line moves by ``-2 pi f tau`` (tau in ms)."""
+    n = len(freqs)
+    return np.concatenate([np.zeros(n), -2e-3 * np.pi * np.asarray(freqs)]) * np.concatenate([weights, weights])
+
+
+def fit_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[int, ...], lo: np.ndarray,
+               hi: np.ndarray) -> SubsetFit:
+    """Bounded robust linear least squares ``r0 + J[:, subset] x + dcol tau`` (weighted residuals).
+
+    Parameters
+    ----------
+    jac : (m, p) weighted Jacobian per unit ln(parameter).
+    r0 : (m,) weighted residuals of the current model.
+    dcol : (m,) weighted Jacobian column of the delay (per ms).
+    subset : indices of the parameters fitted (others stay).
+    lo, hi : (p,) bounds of ln(value / current value).
+    """
+    a = np.column_stack([jac[:, list(subset)], dcol]) if subset else dcol[:, None]
+    k = a.shape[1]
+    lb = np.concatenate([lo[list(subset)], [-5.0]]) if subset else np.array([-5.0])
+    ub = np.concatenate([hi[list(subset)], [5.0]]) if subset else np.array([5.0])
+    x0 = np.clip(np.zeros(k), lb + 1e-9, ub - 1e-9)
+    sol = optimize.least_squares(lambda x: r0 + a @ x, x0, jac=lambda x: a, bounds=(lb, ub), loss="soft_l1",
+                                 f_scale=ROBUST_SCALE, method="trf")
+    res = r0 + a @ sol.x
+    m = len(res)
+    dof = max(m - k, 1)
+    s2 = max(float(np.sum(res ** 2)) / dof, 1.0)  # weights are 1/noise: unit variance is the noise's
+    try:
+        cov = s2 * np.linalg.inv(a.T @ a)
+    except np.linalg.LinAlgError:
+        cov = np.full((k, k), np.inf)
+    span = ub - lb
+    on = bool(np.any((sol.x[:-1] - lb[:-1] < falsify.ON_BOUND * span[:-1]) |
+                     (ub[:-1] - sol.x[:-1] < falsify.ON_BOUND * span[:-1]))) if subset else False
+    return SubsetFit(tuple(subset), sol.x[:-1], float(sol.x[-1]) * 1e-3, res, criteria.bic(res, k), cov[:-1, :-1],
+                     dof, on)
+
+
+def best_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                ) -> tuple[SubsetFit, SubsetFit]:
+    """The delay-only fit and the subset of parameters with the lowest BIC whose values are not on a
+    bound (a bounded fit that hits its bound is not identified), a larger subset entering only by
+    :data:`SUBSET_MARGIN`.  Exhaustive, smallest subsets first: at most 2^4 - 1 subsets."""
+    p = jac.shape[1]
+    base = fit_subset(jac, r0, dcol, (), lo, hi)
+    best = base
+    for size in range(1, p + 1):
+        for sub in itertools.combinations(range(p), size):
+            if not np.all(np.isfinite(jac[:, list(sub)])) or np.any(np.abs(jac[:, list(sub)]).sum(axis=0) == 0):
+                continue
+            f = fit_subset(jac, r0, dcol, sub, lo, hi)
+            # a larger subset must beat the best smaller one by positive evidence (BIC 2, Kass & Raftery):
+            # with a dozen residuals, ln n alone lets a third parameter in one time in ten
+            if not f.on_bound and f.bic < best.bic - (SUBSET_MARGIN if len(sub) > len(best.subset) else 0.0):
+                best = f
+    return base, best
+
+
+@dataclass
+class Identification:
+    """What the stage found (kept on the loop, reported as ``parameter_updates``)."""
+
+    names: list[tuple[str, str]]
+    before: dict[str, float]
+    after: dict[str, float]
+    intervals: dict[str, list[float]]
+    delta_bic: float
+    fit_fraction: float
+    held_fraction: float
+    lines: list[float] = field(default_factory=list)
+    why: dict[str, str] = field(default_factory=dict)
+
+
+class HardwareIdentification:
+    """The stage (module docstring): ``run(ctx, cur)`` returns the updated evaluation, or ``cur``."""
+
+    def __init__(self, parameters: tuple[HardwareParameter, ...] = HARDWARE):
+        self.parameters = parameters
+
+    # --- evidence --------------------------------------------------------------------------------
+    def evidence_lines(self, ctx: Correlator, cur: Evaluation) -> list[float]:
+        """Strong record lines that are drive orders and that the nominal model produces (both 10x floor)."""
+        strong = ctx.strong_lines(count=2 * MAX_LINES)
+        d = np.abs(ctx.record_lines(strong))
+        m = np.abs(ctx.model_lines(cur, strong))
+        fl = ctx.line_floor(strong)
+        ok = [f for f, a, b, e in zip(strong, d, m, fl, strict=True)
+              if a > 10 * e and b > 10 * e and ctx.drive.order_of(f, ctx.tol_hz) is not None]
+        return sorted(ok[:MAX_LINES])
+
+    def weights(self, ctx: Correlator, lines: list[float], part: str = "fit") -> np.ndarray:
+        """1 / expected error of ``ln|.|`` and ``arg`` of a line: its relative noise, not below the
+        model-form floor :data:`MODEL_FLOOR` (a line 100x above the floor does not know its transfer
+        to 1 %)."""
+        d = np.abs(ctx.record_lines(lines, part))
+        return 1.0 / np.maximum(ctx.line_noise(lines, part) / np.maximum(d, 1e-300), MODEL_FLOOR)
+
+    def residual(self, ctx: Correlator, ev: Evaluation, lines: list[float], w: np.ndarray, part: str = "fit"
+                 ) -> np.ndarray:
+        q = ctx.model_lines(ev, lines, part) / ctx.record_lines(lines, part)
+        return np.concatenate([np.log(np.abs(q)) * w, np.angle(q) * w])
+
+    def delay_free(self, r: np.ndarray, dcol: np.ndarray) -> np.ndarray:
+        """Residual with its best delay removed (the delay is the facility's, not the hardware's)."""
+        tau = -float(dcol @ r) / float(dcol @ dcol) if float(dcol @ dcol) > 0 else 0.0
+        return r + dcol * tau
+
+    # --- the stage -------------------------------------------------------------------------------
+    def run(self, ctx: Correlator, cur: Evaluation) -> tuple[Evaluation, Identification | None]:
+        params = [p for p in self.parameters if p.role in ctx.roles and ctx.nominal(p.role, p.name) > 0]
+        lines = self.evidence_lines(ctx, cur)
+        if len(lines) < MIN_LINES or not params:
+            ctx.say(f"hardware identification: {len(lines)} lines the nominal model predicts (< {MIN_LINES}): "
+                    "not identified")
+            return cur, None
+        w = self.weights(ctx, lines)
+        dcol = delay_column(np.asarray(lines), w)
+        r0 = self.residual(ctx, cur, lines, w)
+        keys = [f"{ctx.roles[p.role]}.{p.name}" for p in params]
+        cur_v = np.array([ctx.value(p.role, p.name, cur.params) for p in params])
+        nom = np.array([ctx.nominal(p.role, p.name) for p in params])
+        steps = np.array([p.step for p in params])
+        evs = ctx.evaluate_many([{**cur.params, k: v * math.exp(s)} for k, v, s in zip(keys, cur_v, steps,
+                                                                                        strict=True)])
+        jac = np.column_stack([(self.residual(ctx, e, lines, w) - r0) / s for e, s in zip(evs, steps, strict=True)])
+        lo = np.log(nom * np.array([p.bounds[0] for p in params]) / cur_v)
+        hi = np.log(nom * np.array([p.bounds[1] for p in params]) / cur_v)
+        base, best = best_subset(jac, r0, dcol, lo, hi)
+        ctx.say(f"hardware identification on {len(lines)} lines {[round(f, 2) for f in lines]} Hz: predicted dBIC "
+                f"{best.bic - base.bic:+.1f} for {[params[i].name for i in best.subset]}")
+        if not best.subset or best.bic - base.bic > -ctx.s.bic_threshold:
+            ctx.say("hardware identification: no nominal parameter pays for itself; the datasheet values stay")
+            return cur, None
+        sub = list(best.subset)
+        x = best.x.copy()
+        # chord steps with the first Jacobian: the transfer is not linear over +-20 % of Km
+        a = np.column_stack([jac[:, sub], dcol])
+        for _ in range(2):
+            trial = {**cur.params, **{keys[i]: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}}
+            ev = ctx.evaluate_many([trial])[0]
+            r = self.residual(ctx, ev, lines, w)
+            lb = np.concatenate([lo[sub] - x, [-5.0]])
+            ub = np.concatenate([hi[sub] - x, [5.0]])
+            sol = optimize.least_squares(lambda z, r=r: r + a @ z, np.clip(np.zeros(len(sub) + 1), lb + 1e-9,
+                                         ub - 1e-9), jac=lambda z: a, bounds=(lb, ub), loss="soft_l1",
+                                         f_scale=ROBUST_SCALE)
+            x = x + sol.x[:-1]
+            if np.all(np.abs(sol.x[:-1]) < 0.005):
+                break
+        values = {params[i].name: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}
+        new = {**cur.params, **{keys[i]: values[params[i].name] for i in sub}}
+        bounds = {params[i].name: (float(nom[i] * params[i].bounds[0]), float(nom[i] * params[i].bounds[1]))
+                  for i in sub}
+        reason = falsify.out_of_bounds(bounds, values)
+        ev = None
+        if reason is None:
+            ev = ctx.evaluate(new, align=True)
+            base_fit = self.delay_free(r0, dcol)
+            after_fit = self.delay_free(self.residual(ctx, ev, lines, w), dcol)
+            dbic = criteria.bic(after_fit, len(sub) + 1) - criteria.bic(base_fit, 1)
+            if dbic > -ctx.s.bic_threshold:
+                reason = f"verified dBIC {dbic:+.1f} does not pay for its {len(sub)} parameters"
+        if reason is None:
+            frac = self._explained(ctx, cur, ev, lines, "fit")
+            held = self._explained(ctx, cur, ev, lines, "held")
+            if frac <= 0 or held < ctx.s.held_out_ratio * frac:
+                reason = (f"it explains {100 * held:.0f} % of the lines' mismatch on the held-out part against "
+                          f"{100 * frac:.0f} % in the fit window: it does not carry")
+        if reason is None:
+            reason = falsify.whole_record_reason(ctx, cur, ev, nrmse_test=True, band_test=False) or \
+                falsify.band_error_reason(ctx, cur, ev)
+        label = ", ".join(f"{k} = {v:.4g}" for k, v in values.items())
+        if reason is not None:
+            ctx.rejected.append({"label": "hardware_identification", "name": "hardware_identification",
+                                 "values": values, "reason": reason, "signature_hz": []})
+            ctx.say(f"hardware identification {{{label}}} rejected: {reason}")
+            return cur, None
+        t = float(stats.t.ppf(0.975, best.dof))
+        intervals = {}
+        for j, i in enumerate(sub):
+            half = t * math.sqrt(max(float(best.cov[j, j]), 0.0))
+            v = values[params[i].name]
+            intervals[params[i].name] = [v * math.exp(-half), v * math.exp(half)]
+        ident = Identification([(params[i].role, params[i].name) for i in sub],
+                               {params[i].name: float(cur_v[i]) for i in sub}, values, intervals, dbic, frac, held,
+                               lines, {params[i].name: params[i].why for i in sub})
+        label = ", ".join(f"{k} = {v:.4g} [{intervals[k][0]:.4g}, {intervals[k][1]:.4g}]" for k, v in values.items())
+        ctx.say(f"hardware identified {{{label}}} (verified dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of the "
+                f"lines' mismatch in the fit window, {100 * held:.0f} % held out)")
+        return ev, ident
+
+    def _explained(self, ctx: Correlator, before: Evaluation, after: Evaluation, lines: list[float], part: str
+                   ) -> float:
+        """Share of the lines' weighted mismatch (delay removed) that the update removes on ``part``."""
+        w = self.weights(ctx, lines, part)
+        dcol = delay_column(np.asarray(lines), w)
+        e0 = float(np.sum(self.delay_free(self.residual(ctx, before, lines, w, part), dcol) ** 2))
+        e1 = float(np.sum(self.delay_free(self.residual(ctx, after, lines, w, part), dcol) ** 2))
+        return 1.0 - e1 / e0 if e0 > 0 else 0.0
