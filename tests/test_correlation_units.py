@@ -139,8 +139,9 @@ def test_identification_recovers_the_parameters_that_pay_and_leaves_the_others()
 
 
 def test_identification_of_a_nominal_record_changes_nothing():
-    """Nothing off nominal: no subset pays the BIC threshold (6) in at least 95 % of 100 draws."""
-    from cosim.correlation.identify import best_subset
+    """Nothing off nominal: no subset pays the BIC threshold (6, with the look-elsewhere term of the subset
+    search) in at least 95 of 100 draws."""
+    from cosim.correlation.identify import best_subset, subset_search
 
     rng = np.random.default_rng(8)
     false = 0
@@ -149,7 +150,7 @@ def test_identification_of_a_nominal_record_changes_nothing():
         r0 = -dcol * 0.03 + rng.normal(0, noise, len(dcol))
         lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
         base, best = best_subset(jac, r0, dcol, lo, hi)
-        false += bool(best.subset) and best.bic - base.bic <= -6.0
+        false += bool(best.subset) and best.bic - base.bic + subset_search(3, len(best.subset)) <= -6.0
     assert false <= 5
 
 

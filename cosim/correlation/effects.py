@@ -219,6 +219,16 @@ class Effect:
         """The effect's own falsification test: None if it passes, else the reason it fails."""
         return None
 
+    def coordinates(self, ctx: Correlator, params: dict) -> tuple[np.ndarray, list[float]] | None:
+        """Coordinates in which the effect is linear and their finite-difference steps, for a joint fit
+        with the hardware's parameters (:mod:`cosim.correlation.identify`); None: not refitted jointly."""
+        return None
+
+    def from_coordinates(self, ctx: Correlator, theta: np.ndarray, fixed: dict, cov: np.ndarray | None = None
+                         ) -> tuple[dict, dict, dict]:
+        """``({"unit.param": v}, values, std)`` of coordinates ``theta`` (std from their covariance ``cov``)."""
+        raise NotImplementedError
+
 
 class LineEffect(Effect):
     """An effect whose lines are linear in its coordinates: ``("real", Param)`` or
@@ -267,6 +277,13 @@ class LineEffect(Effect):
                 out[f"{unit}.{c[2].name}"] = float(math.atan2(theta[i + 1], theta[i]))
                 i += 2
         return out
+
+    def coordinates(self, ctx, params):
+        return self._theta(ctx, params)
+
+    def from_coordinates(self, ctx, theta, fixed, cov=None):
+        values, std = self._values_std(theta, np.zeros((len(theta), len(theta))) if cov is None else cov)
+        return self._params(ctx, theta, fixed), values, std
 
     def _values_std(self, theta: np.ndarray, cov: np.ndarray) -> tuple[dict, dict]:
         values, std, i = {}, {}, 0

@@ -36,7 +36,7 @@ from scipy import optimize, stats
 from cosim.correlation import criteria, falsify
 
 if TYPE_CHECKING:
-    from cosim.correlation.loop import Correlator
+    from cosim.correlation.loop import Accepted, Correlator
     from cosim.correlation.residual import Evaluation
 
 ROBUST_SCALE = 3.0   # soft_l1 scale of the weighted residuals: 3 expected errors (beyond it a line is an outlier)
@@ -81,14 +81,16 @@ HARDWARE = (
 
 @dataclass
 class SubsetFit:
-    """A bounded robust fit of some parameters (indices ``subset``) plus the delay nuisance."""
+    """A bounded robust fit of some parameters (indices ``subset``), the always-fitted coordinates of an
+    effect (``extra``, unbounded) and the delay nuisance."""
 
     subset: tuple[int, ...]
     x: np.ndarray            # ln(value / current value) of the subset's parameters
+    extra: np.ndarray        # steps of the effect's coordinates
     tau: float               # s, residual delay
     resid: np.ndarray        # weighted residuals after the fit (linearised)
     bic: float
-    cov: np.ndarray          # covariance of x (statistical, from the weighted Jacobian)
+    cov: np.ndarray          # covariance of (x, extra) (statistical, from the weighted Jacobian)
     dof: int
     on_bound: bool = False
 
@@ -100,8 +102,8 @@ def delay_column(freqs: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def fit_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[int, ...], lo: np.ndarray,
-               hi: np.ndarray) -> SubsetFit:
-    """Bounded robust linear least squares ``r0 + J[:, subset] x + dcol tau`` (weighted residuals).
+               hi: np.ndarray, extra: np.ndarray | None = None, loss: str = "soft_l1") -> SubsetFit:
+    """Bounded robust linear least squares ``r0 + J[:, subset] x + E e + dcol tau`` (weighted residuals).
 
     Parameters
     ----------
@@ -110,47 +112,67 @@ def fit_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[
     dcol : (m,) weighted Jacobian column of the delay (per ms).
     subset : indices of the parameters fitted (others stay).
     lo, hi : (p,) bounds of ln(value / current value).
+    extra : (m, q) weighted Jacobian of coordinates always fitted, unbounded (an effect's), or None.
+    loss : ``soft_l1`` (robust: lines an undeclared effect moves) or ``linear`` (every line is modelled).
     """
-    a = np.column_stack([jac[:, list(subset)], dcol]) if subset else dcol[:, None]
+    sub = list(subset)
+    ex = np.zeros((len(r0), 0)) if extra is None else extra
+    a = np.column_stack([jac[:, sub], ex, dcol])
     k = a.shape[1]
-    lb = np.concatenate([lo[list(subset)], [-5.0]]) if subset else np.array([-5.0])
-    ub = np.concatenate([hi[list(subset)], [5.0]]) if subset else np.array([5.0])
+    q = ex.shape[1]
+    lb = np.concatenate([lo[sub], np.full(q, -np.inf), [-5.0]])
+    ub = np.concatenate([hi[sub], np.full(q, np.inf), [5.0]])
     x0 = np.clip(np.zeros(k), lb + 1e-9, ub - 1e-9)
-    sol = optimize.least_squares(lambda x: r0 + a @ x, x0, jac=lambda x: a, bounds=(lb, ub), loss="soft_l1",
+    sol = optimize.least_squares(lambda x: r0 + a @ x, x0, jac=lambda x: a, bounds=(lb, ub), loss=loss,
                                  f_scale=ROBUST_SCALE, method="trf")
     res = r0 + a @ sol.x
-    m = len(res)
-    dof = max(m - k, 1)
+    dof = max(len(res) - k, 1)
     s2 = max(float(np.sum(res ** 2)) / dof, 1.0)  # weights are 1/noise: unit variance is the noise's
     try:
         cov = s2 * np.linalg.inv(a.T @ a)
     except np.linalg.LinAlgError:
         cov = np.full((k, k), np.inf)
-    span = ub - lb
-    on = bool(np.any((sol.x[:-1] - lb[:-1] < falsify.ON_BOUND * span[:-1]) |
-                     (ub[:-1] - sol.x[:-1] < falsify.ON_BOUND * span[:-1]))) if subset else False
-    return SubsetFit(tuple(subset), sol.x[:-1], float(sol.x[-1]) * 1e-3, res, criteria.bic(res, k), cov[:-1, :-1],
-                     dof, on)
+    ns = len(sub)
+    span = hi[sub] - lo[sub]
+    xs = sol.x[:ns]
+    on = bool(np.any((xs - lo[sub] < falsify.ON_BOUND * span) | (hi[sub] - xs < falsify.ON_BOUND * span)))
+    return SubsetFit(tuple(sub), xs, sol.x[ns:ns + q], float(sol.x[-1]) * 1e-3, res, criteria.bic(res, k),
+                     cov[:-1, :-1], dof, on)
 
 
-def best_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, lo: np.ndarray, hi: np.ndarray
-                ) -> tuple[SubsetFit, SubsetFit]:
-    """The delay-only fit and the subset of parameters with the lowest BIC whose values are not on a
-    bound (a bounded fit that hits its bound is not identified), a larger subset entering only by
-    :data:`SUBSET_MARGIN`.  Exhaustive, smallest subsets first: at most 2^4 - 1 subsets."""
+def best_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                extra: np.ndarray | None = None, loss: str = "soft_l1") -> tuple[SubsetFit, SubsetFit]:
+    """The fit without parameters (delay and ``extra`` only) and the subset of parameters with the lowest
+    BIC whose values are not on a bound (a bounded fit that hits its bound is not identified), a larger
+    subset entering only by :data:`SUBSET_MARGIN`.  Exhaustive, smallest subsets first: at most 2^4 - 1."""
     p = jac.shape[1]
-    base = fit_subset(jac, r0, dcol, (), lo, hi)
+    base = fit_subset(jac, r0, dcol, (), lo, hi, extra, loss)
     best = base
     for size in range(1, p + 1):
         for sub in itertools.combinations(range(p), size):
             if not np.all(np.isfinite(jac[:, list(sub)])) or np.any(np.abs(jac[:, list(sub)]).sum(axis=0) == 0):
                 continue
-            f = fit_subset(jac, r0, dcol, sub, lo, hi)
+            f = fit_subset(jac, r0, dcol, sub, lo, hi, extra, loss)
             # a larger subset must beat the best smaller one by positive evidence (BIC 2, Kass & Raftery):
             # with a dozen residuals, ln n alone lets a third parameter in one time in ten
             if not f.on_bound and f.bic < best.bic - (SUBSET_MARGIN if len(sub) > len(best.subset) else 0.0):
                 best = f
     return base, best
+
+
+def best_delay(q: np.ndarray, lines, w: np.ndarray, span: float = 5e-3, step: float = 1e-5) -> float:
+    """Delay (s) that best aligns the phases of the ratios ``q`` (model / record): the grid point of
+    ``[-span, span]`` maximising ``sum w^2 cos(arg q - 2 pi f tau)``.  A grid, not a linear fit: a
+    delay of 2 ms wraps the phase of a 400 Hz line past pi."""
+    taus = np.arange(-span, span + step / 2, step)
+    ph = np.angle(q)[None, :] - 2 * np.pi * np.asarray(lines)[None, :] * taus[:, None]
+    return float(taus[int(np.argmax((np.asarray(w) ** 2 * np.cos(ph)).sum(axis=1)))])
+
+
+def subset_search(p: int, size: int) -> float:
+    """Look-elsewhere term of a subset of ``size`` parameters chosen among the ``C(p, size)`` of that size
+    (:func:`cosim.correlation.criteria.look_elsewhere`): the search is a choice among alternatives."""
+    return criteria.look_elsewhere(math.comb(p, size)) if size else 0.0
 
 
 @dataclass
@@ -192,71 +214,135 @@ class HardwareIdentification:
         d = np.abs(ctx.record_lines(lines, part))
         return 1.0 / np.maximum(ctx.line_noise(lines, part) / np.maximum(d, 1e-300), MODEL_FLOOR)
 
-    def residual(self, ctx: Correlator, ev: Evaluation, lines: list[float], w: np.ndarray, part: str = "fit"
-                 ) -> np.ndarray:
-        q = ctx.model_lines(ev, lines, part) / ctx.record_lines(lines, part)
-        return np.concatenate([np.log(np.abs(q)) * w, np.angle(q) * w])
+    def ratio(self, ctx: Correlator, ev: Evaluation, lines: list[float], part: str = "fit") -> np.ndarray:
+        """Complex ratio model / record of the lines."""
+        return ctx.model_lines(ev, lines, part) / ctx.record_lines(lines, part)
 
-    def delay_free(self, r: np.ndarray, dcol: np.ndarray) -> np.ndarray:
-        """Residual with its best delay removed (the delay is the facility's, not the hardware's)."""
-        tau = -float(dcol @ r) / float(dcol @ dcol) if float(dcol @ dcol) > 0 else 0.0
-        return r + dcol * tau
+    def residual(self, q: np.ndarray, lines: list[float], w: np.ndarray, tau: float = 0.0) -> np.ndarray:
+        """Weighted ``[ln|q|, arg(q exp(-2 pi i f tau))]`` (phase wrapped to (-pi, pi]) of the ratios ``q``, with
+        the model delayed by ``tau`` (s) more."""
+        qq = q * np.exp(-2j * np.pi * np.asarray(lines) * tau)
+        return np.concatenate([np.log(np.abs(qq)) * w, np.angle(qq) * w])
+
+    def delay_free(self, q: np.ndarray, lines: list[float], w: np.ndarray) -> tuple[np.ndarray, float]:
+        """Residual at the best delay (the delay is the facility's, not the hardware's), and that delay (s)."""
+        tau = best_delay(q, lines, w)
+        dcol = delay_column(np.asarray(lines), w)
+        r = self.residual(q, lines, w, tau)
+        step = -float(dcol @ r) / float(dcol @ dcol) if float(dcol @ dcol) > 0 else 0.0  # linear, per ms
+        tau += 1e-3 * step
+        return self.residual(q, lines, w, tau), tau
 
     # --- the stage -------------------------------------------------------------------------------
     def run(self, ctx: Correlator, cur: Evaluation) -> tuple[Evaluation, Identification | None]:
+        """Before the effect search: the hardware's parameters alone, on the lines the nominal model predicts."""
+        return self._stage(ctx, cur, None)
+
+    def joint(self, ctx: Correlator, cur: Evaluation, acc: Accepted) -> tuple[Evaluation, Identification | None]:
+        """After an effect is added: its coordinates and the hardware's parameters refitted together, its own
+        lines added to the evidence.  An effect's line near a resonance carries the resonance's phase (an
+        offset or a gain error has a fixed sign in the drive's angle), which the nominal lines may not."""
+        if acc.proposal.effect.coordinates(ctx, {**cur.params, **acc.proposal.fixed}) is None:
+            return cur, None
+        return self._stage(ctx, cur, acc)
+
+    def _stage(self, ctx: Correlator, cur: Evaluation, acc: Accepted | None
+               ) -> tuple[Evaluation, Identification | None]:
+        what = "hardware identification" if acc is None else f"joint refit with {acc.proposal.effect.label()}"
         params = [p for p in self.parameters if p.role in ctx.roles and ctx.nominal(p.role, p.name) > 0]
         lines = self.evidence_lines(ctx, cur)
+        if acc is not None:  # the effect's own lines, where the record shows them
+            sig = [f for f in acc.proposal.signature if ctx.s.f_min <= f <= ctx.f_hi]
+            d = np.abs(ctx.record_lines(sig)) if sig else np.array([])
+            for f, a in zip(sig, d, strict=True):
+                if a > 10 * float(ctx.line_floor([f])[0]) and all(abs(f - g) > ctx.tol_hz for g in lines):
+                    lines.append(f)
+            lines.sort()
         if len(lines) < MIN_LINES or not params:
-            ctx.say(f"hardware identification: {len(lines)} lines the nominal model predicts (< {MIN_LINES}): "
-                    "not identified")
+            ctx.say(f"{what}: {len(lines)} lines the model predicts (< {MIN_LINES}): not identified")
             return cur, None
         w = self.weights(ctx, lines)
         dcol = delay_column(np.asarray(lines), w)
-        r0 = self.residual(ctx, cur, lines, w)
+        q0 = self.ratio(ctx, cur, lines)
+        tau0 = best_delay(q0, lines, w)  # phases wrap: the linear delay column only refines this
+        r0 = self.residual(q0, lines, w, tau0)
         keys = [f"{ctx.roles[p.role]}.{p.name}" for p in params]
         cur_v = np.array([ctx.value(p.role, p.name, cur.params) for p in params])
         nom = np.array([ctx.nominal(p.role, p.name) for p in params])
         steps = np.array([p.step for p in params])
-        evs = ctx.evaluate_many([{**cur.params, k: v * math.exp(s)} for k, v, s in zip(keys, cur_v, steps,
-                                                                                        strict=True)])
-        jac = np.column_stack([(self.residual(ctx, e, lines, w) - r0) / s for e, s in zip(evs, steps, strict=True)])
+        variants = [{**cur.params, k: v * math.exp(st)} for k, v, st in zip(keys, cur_v, steps, strict=True)]
+        theta, csteps, eff = np.zeros(0), [], None
+        if acc is not None:
+            eff, prop = acc.proposal.effect, acc.proposal
+            theta, csteps = eff.coordinates(ctx, {**cur.params, **prop.fixed})
+            variants += eff.variants(ctx, prop, cur)
+        evs = ctx.evaluate_many(variants)
+        cols = [self.residual(self.ratio(ctx, e, lines) / q0, lines, w) for e in evs]  # changes, wrap-free
+        jac = np.column_stack([c / st for c, st in zip(cols[:len(params)], steps, strict=True)])
+        extra = np.column_stack([c / st for c, st in zip(cols[len(params):], csteps, strict=True)]) \
+            if acc is not None else None
         lo = np.log(nom * np.array([p.bounds[0] for p in params]) / cur_v)
         hi = np.log(nom * np.array([p.bounds[1] for p in params]) / cur_v)
-        base, best = best_subset(jac, r0, dcol, lo, hi)
-        ctx.say(f"hardware identification on {len(lines)} lines {[round(f, 2) for f in lines]} Hz: predicted dBIC "
+        # before any effect, a line an undeclared effect moves is an outlier of the transfer (robust loss); in
+        # the joint refit the effect's lines are modelled, and the criterion is on the squares it minimises
+        loss = "soft_l1" if acc is None else "linear"
+        base, best = best_subset(jac, r0, dcol, lo, hi, extra, loss)
+        # the linearised prediction ranks and gates (its first-order step over +-20 % is rough); the verified
+        # criterion, after the chord steps, pays the look-elsewhere term of the subset search too
+        ctx.say(f"{what} on {len(lines)} lines {[round(f, 2) for f in lines]} Hz: predicted dBIC "
                 f"{best.bic - base.bic:+.1f} for {[params[i].name for i in best.subset]}")
         if not best.subset or best.bic - base.bic > -ctx.s.bic_threshold:
-            ctx.say("hardware identification: no nominal parameter pays for itself; the datasheet values stay")
+            ctx.say(f"{what}: no nominal parameter pays for itself; they stay")
             return cur, None
         sub = list(best.subset)
-        x = best.x.copy()
+        x, e, tau = best.x.copy(), best.extra.copy(), best.tau
+        q = len(theta)
+
+        def assemble(x, e):
+            out = {**cur.params, **{keys[i]: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}}
+            if eff is not None:
+                out.update(eff.from_coordinates(ctx, theta + e, acc.proposal.fixed)[0])
+            return out
+
         # chord steps with the first Jacobian: the transfer is not linear over +-20 % of Km
-        a = np.column_stack([jac[:, sub], dcol])
+        a = np.column_stack([jac[:, sub], extra, dcol]) if extra is not None else np.column_stack([jac[:, sub], dcol])
         for _ in range(2):
-            trial = {**cur.params, **{keys[i]: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}}
-            ev = ctx.evaluate_many([trial])[0]
-            r = self.residual(ctx, ev, lines, w)
-            lb = np.concatenate([lo[sub] - x, [-5.0]])
-            ub = np.concatenate([hi[sub] - x, [5.0]])
-            sol = optimize.least_squares(lambda z, r=r: r + a @ z, np.clip(np.zeros(len(sub) + 1), lb + 1e-9,
-                                         ub - 1e-9), jac=lambda z: a, bounds=(lb, ub), loss="soft_l1",
+            r = self.residual(self.ratio(ctx, ctx.evaluate_many([assemble(x, e)])[0], lines), lines, w, tau0 + tau)
+            lb = np.concatenate([lo[sub] - x, np.full(q, -np.inf), [-5.0]])
+            ub = np.concatenate([hi[sub] - x, np.full(q, np.inf), [5.0]])
+            sol = optimize.least_squares(lambda z, r=r: r + a @ z, np.clip(np.zeros(a.shape[1]), lb + 1e-9,
+                                         ub - 1e-9), jac=lambda z: a, bounds=(lb, ub), loss=loss,
                                          f_scale=ROBUST_SCALE)
-            x = x + sol.x[:-1]
-            if np.all(np.abs(sol.x[:-1]) < 0.005):
+            x, e = x + sol.x[:len(sub)], e + sol.x[len(sub):len(sub) + q]
+            tau += 1e-3 * sol.x[-1]
+            if np.all(np.abs(sol.x[:len(sub)]) < 0.005) and np.all(np.abs(sol.x[len(sub):-1]) <= 0.02 * np.maximum(
+                    np.abs(theta + e), np.asarray(csteps) * 0.05)):
                 break
         values = {params[i].name: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}
-        new = {**cur.params, **{keys[i]: values[params[i].name] for i in sub}}
+        new = assemble(x, e)
         bounds = {params[i].name: (float(nom[i] * params[i].bounds[0]), float(nom[i] * params[i].bounds[1]))
                   for i in sub}
         reason = falsify.out_of_bounds(bounds, values)
+        eff_values, eff_std = {}, {}
+        if eff is not None:
+            _, eff_values, eff_std = eff.from_coordinates(ctx, theta + e, acc.proposal.fixed,
+                                                          best.cov[len(sub):, len(sub):])
+            reason = reason or falsify.out_of_bounds(eff.bounds(ctx), eff_values)
         ev = None
         if reason is None:
-            ev = ctx.evaluate(new, align=True)
-            base_fit = self.delay_free(r0, dcol)
-            after_fit = self.delay_free(self.residual(ctx, ev, lines, w), dcol)
-            dbic = criteria.bic(after_fit, len(sub) + 1) - criteria.bic(base_fit, 1)
+            # aligned by the phases of the lines it predicts, not by cross-correlation: a strong line the
+            # model still lacks (the effect not yet fitted) would pull a cross-correlation off
+            ev = ctx.evaluate(new)
+            after_fit, tau_ev = self.delay_free(self.ratio(ctx, ev, lines), lines, w)
+            old_delay, ctx.delay = ctx.delay, ctx.delay + tau_ev
+            ev = ctx.evaluate(new)  # the same run (cached), sampled at the delay the lines give
+            ctx.delay = old_delay
+            before_fit, _ = self.delay_free(q0, lines, w)
+            dbic = criteria.bic(after_fit, len(sub) + q + 1) - criteria.bic(before_fit, q + 1) + \
+                subset_search(len(params), len(sub))
             if dbic > -ctx.s.bic_threshold:
-                reason = f"verified dBIC {dbic:+.1f} does not pay for its {len(sub)} parameters"
+                reason = (f"verified dBIC {dbic:+.1f} (look-elsewhere over the subsets included) does not pay for "
+                          f"its {len(sub)} parameters")
         if reason is None:
             frac = self._explained(ctx, cur, ev, lines, "fit")
             held = self._explained(ctx, cur, ev, lines, "held")
@@ -266,11 +352,11 @@ class HardwareIdentification:
         if reason is None:
             reason = falsify.whole_record_reason(ctx, cur, ev, nrmse_test=True, band_test=False) or \
                 falsify.band_error_reason(ctx, cur, ev)
-        label = ", ".join(f"{k} = {v:.4g}" for k, v in values.items())
+        label = ", ".join(f"{k} = {v:.4g}" for k, v in {**values, **eff_values}.items())
         if reason is not None:
-            ctx.rejected.append({"label": "hardware_identification", "name": "hardware_identification",
-                                 "values": values, "reason": reason, "signature_hz": []})
-            ctx.say(f"hardware identification {{{label}}} rejected: {reason}")
+            ctx.rejected.append({"label": what, "name": "hardware_identification", "values": values,
+                                 "reason": reason, "signature_hz": []})
+            ctx.say(f"{what} {{{label}}} rejected: {reason}")
             return cur, None
         t = float(stats.t.ppf(0.975, best.dof))
         intervals = {}
@@ -278,19 +364,26 @@ class HardwareIdentification:
             half = t * math.sqrt(max(float(best.cov[j, j]), 0.0))
             v = values[params[i].name]
             intervals[params[i].name] = [v * math.exp(-half), v * math.exp(half)]
+        if acc is not None:  # the effect now carries the joint fit's values and uncertainty
+            f = acc.fit
+            f.params, f.values, f.std, f.dof = new, {**f.values, **eff_values}, {**f.std, **eff_std}, best.dof
         ident = Identification([(params[i].role, params[i].name) for i in sub],
-                               {params[i].name: float(cur_v[i]) for i in sub}, values, intervals, dbic, frac, held,
+                               {params[i].name: float(nom[i]) for i in sub}, values, intervals, dbic, frac, held,
                                lines, {params[i].name: params[i].why for i in sub})
         label = ", ".join(f"{k} = {v:.4g} [{intervals[k][0]:.4g}, {intervals[k][1]:.4g}]" for k, v in values.items())
-        ctx.say(f"hardware identified {{{label}}} (verified dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of the "
-                f"lines' mismatch in the fit window, {100 * held:.0f} % held out)")
+        ctx.say(f"{what}: identified {{{label}}}{' with ' + _short(eff_values) if eff_values else ''} (verified "
+                f"dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of the lines' mismatch in the fit window, "
+                f"{100 * held:.0f} % held out)")
         return ev, ident
 
     def _explained(self, ctx: Correlator, before: Evaluation, after: Evaluation, lines: list[float], part: str
                    ) -> float:
         """Share of the lines' weighted mismatch (delay removed) that the update removes on ``part``."""
         w = self.weights(ctx, lines, part)
-        dcol = delay_column(np.asarray(lines), w)
-        e0 = float(np.sum(self.delay_free(self.residual(ctx, before, lines, w, part), dcol) ** 2))
-        e1 = float(np.sum(self.delay_free(self.residual(ctx, after, lines, w, part), dcol) ** 2))
+        e0 = float(np.sum(self.delay_free(self.ratio(ctx, before, lines, part), lines, w)[0] ** 2))
+        e1 = float(np.sum(self.delay_free(self.ratio(ctx, after, lines, part), lines, w)[0] ** 2))
         return 1.0 - e1 / e0 if e0 > 0 else 0.0
+
+
+def _short(values: dict) -> str:
+    return "{" + ", ".join(f"{k} = {v:.4g}" for k, v in values.items()) + "}"

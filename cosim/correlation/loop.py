@@ -395,6 +395,12 @@ class Correlator:
             self.delay = ev.delay
             k_total += acc.fit.k
             cur = ev
+            if s.identify:
+                # the effect's own lines carry the transfer near a resonance: refit it with the hardware
+                cur, ident = HardwareIdentification().joint(self, cur, acc)
+                if ident is not None:
+                    self.identified.append(ident)
+                    self.delay = cur.delay
         self.final = cur
         return cur
 

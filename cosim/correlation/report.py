@@ -107,14 +107,17 @@ def build(cor: Correlator) -> dict:
         if not line_set or fr - line_set[-1] > cor.s.line_tol_bins * w.bin_hz:
             line_set.append(float(fr))
     effects_added, parameter_updates = [], []
-    for ident in cor.identified:  # hardware identification (cosim.correlation.identify), before any effect
+    latest = {}  # hardware identification (cosim.correlation.identify): a later joint refit supersedes
+    for ident in cor.identified:
         for role, name in ident.names:
-            parameter_updates.append({"unit": cor.roles[role], "parameter": name, "before": ident.before[name],
-                                      "after": ident.after[name], "interval": ident.intervals.get(name),
-                                      "reason": f"hardware identification: {ident.why[name]}",
-                                      "label": "hardware_identification", "delta_bic": ident.delta_bic,
-                                      "held_out_fraction": ident.held_fraction,
-                                      "evidence_hz": [float(f) for f in ident.lines]})
+            latest[(role, name)] = ident
+    for (role, name), ident in latest.items():
+        parameter_updates.append({"unit": cor.roles[role], "parameter": name, "before": ident.before[name],
+                                  "after": ident.after[name], "interval": ident.intervals.get(name),
+                                  "reason": f"hardware identification: {ident.why[name]}",
+                                  "label": "hardware_identification", "delta_bic": ident.delta_bic,
+                                  "held_out_fraction": ident.held_fraction,
+                                  "evidence_hz": [float(f) for f in ident.lines]})
     for a in cor.accepted:
         eff, fit = a.proposal.effect, a.fit
         unit = cor.roles[eff.role]
