@@ -167,3 +167,38 @@ def test_identification_is_robust_to_a_line_an_effect_moves():
     lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
     f = fit_subset(jac, r0, dcol, (0, 1, 2), lo, hi)
     assert np.all(np.abs(f.x - truth) < 3 * np.sqrt(np.diag(f.cov)))
+
+
+def test_line_delay_is_found_past_a_phase_wrap():
+    """A 1.86 ms delay wraps the 400 and 450 Hz lines past pi: the grid search finds it within one
+    grid step (10 us), with 0.1 rad of phase noise on each line."""
+    from cosim.correlation.identify import best_delay
+
+    rng = np.random.default_rng(10)
+    lines = np.array([50.0, 100.0, 150.0, 200.0, 400.0, 450.0])
+    tau = 1.86e-3
+    q = np.exp(2j * np.pi * lines * tau + 1j * rng.normal(0, 0.1, len(lines))) * (1 + 0.05 * rng.normal(size=6))
+    assert best_delay(q, lines, np.ones(len(lines))) == pytest.approx(tau, abs=1e-5 + 0.1 / (2 * np.pi * 450))
+
+
+def test_identification_intervals_cover_with_model_form_error():
+    """Each line's transfer is off by a model-form error of 10 % (three times the weights' 3 % floor, the
+    same on both windows: not noise): the 95 % interval (larger of statistical and jackknife variance)
+    covers the true parameters in at least 90 % of 200 draws (binomial 3 sigma below 95 %)."""
+    from scipy import stats as st
+
+    from cosim.correlation.identify import fit_subset, jackknife_var
+
+    rng = np.random.default_rng(11)
+    hits = total = 0
+    for _ in range(200):
+        freqs, jac, dcol, _ = _linear_transfer(rng)
+        truth = np.array([0.1, -0.08, 0.0])
+        r0 = -(jac @ truth) + 30.0 * rng.normal(0, 0.10, len(dcol))
+        lo, hi = np.full(3, math.log(0.5)), np.full(3, math.log(2.0))
+        f = fit_subset(jac, r0, dcol, (0, 1), lo, hi)
+        var = np.maximum(np.diag(f.cov), jackknife_var(jac, r0, dcol, (0, 1), lo, hi, None, "soft_l1"))
+        half = st.t.ppf(0.975, f.dof) * np.sqrt(var)
+        hits += int(np.sum(np.abs(f.x - truth[:2]) <= half))
+        total += 2
+    assert hits / total >= 0.90, hits / total

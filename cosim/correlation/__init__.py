@@ -5,6 +5,7 @@ One module per concern (docs/correlation.md, docs/architecture.md):
 - :mod:`.operating` -- the record's operating point, the scenario's unit roles;
 - :mod:`.runner` -- model runs at that point (parallel, cached);
 - :mod:`.spectral`, :mod:`.residual` -- exact-frequency lines, detection, windows, evaluations;
+- :mod:`.identify` -- the hardware's nominal parameters that shape the transfer, fitted first;
 - :mod:`.effects`, :mod:`.broadband` -- the catalogue of candidate effects, one class each;
 - :mod:`.fit`, :mod:`.criteria` -- least squares with intervals, information criteria;
 - :mod:`.falsify` -- the tests a candidate must pass before it is kept;

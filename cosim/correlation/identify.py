@@ -160,6 +160,28 @@ def best_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, lo: np.ndarra
     return base, best
 
 
+def jackknife_var(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[int, ...], lo: np.ndarray,
+                  hi: np.ndarray, extra: np.ndarray | None, loss: str) -> np.ndarray:
+    """Leave-one-line-out (jackknife) variance of the fitted ``(x, extra)``: ``(n-1)/n sum (t_i - t_mean)^2``.
+
+    The statistical covariance treats the lines' errors as independent noise; a model-form error is
+    not noise (the emulated hardware's friction law or damping law moves some lines and not others),
+    and a parameter is only as certain as the lines agree on it.  Rows ``i`` and ``i + n`` of the
+    residual vector are line ``i``'s log-amplitude and phase.
+    """
+    n = len(r0) // 2
+    if n < 3:
+        return np.full(len(subset) + (0 if extra is None else extra.shape[1]), np.inf)
+    fits = []
+    for i in range(n):
+        keep = np.ones(2 * n, dtype=bool)
+        keep[[i, i + n]] = False
+        f = fit_subset(jac[keep], r0[keep], dcol[keep], subset, lo, hi, None if extra is None else extra[keep], loss)
+        fits.append(np.concatenate([f.x, f.extra]))
+    t = np.asarray(fits)
+    return (n - 1) / n * np.sum((t - t.mean(axis=0)) ** 2, axis=0)
+
+
 def best_delay(q: np.ndarray, lines, w: np.ndarray, span: float = 5e-3, step: float = 1e-5) -> float:
     """Delay (s) that best aligns the phases of the ratios ``q`` (model / record): the grid point of
     ``[-span, span]`` maximising ``sum w^2 cos(arg q - 2 pi f tau)``.  A grid, not a linear fit: a
@@ -325,8 +347,12 @@ class HardwareIdentification:
         reason = falsify.out_of_bounds(bounds, values)
         eff_values, eff_std = {}, {}
         if eff is not None:
-            _, eff_values, eff_std = eff.from_coordinates(ctx, theta + e, acc.proposal.fixed,
-                                                          best.cov[len(sub):, len(sub):])
+            cov_e = best.cov[len(sub):, len(sub):].copy()
+            jk = jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss)[len(sub):]
+            # scale the coordinates' covariance so that no diagonal term is below the lines' disagreement
+            scale = float(np.max(jk / np.maximum(np.diag(cov_e), 1e-300))) if len(jk) else 1.0
+            cov_e *= max(scale, 1.0)
+            _, eff_values, eff_std = eff.from_coordinates(ctx, theta + e, acc.proposal.fixed, cov_e)
             reason = reason or falsify.out_of_bounds(eff.bounds(ctx), eff_values)
         ev = None
         if reason is None:
@@ -359,9 +385,11 @@ class HardwareIdentification:
             ctx.say(f"{what} {{{label}}} rejected: {reason}")
             return cur, None
         t = float(stats.t.ppf(0.975, best.dof))
+        # the larger of the statistical variance and the lines' disagreement (jackknife over the lines)
+        var = np.maximum(np.diag(best.cov), jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss))
         intervals = {}
         for j, i in enumerate(sub):
-            half = t * math.sqrt(max(float(best.cov[j, j]), 0.0))
+            half = t * math.sqrt(max(float(var[j]), 0.0))
             v = values[params[i].name]
             intervals[params[i].name] = [v * math.exp(-half), v * math.exp(half)]
         if acc is not None:  # the effect now carries the joint fit's values and uncertainty

@@ -2,6 +2,11 @@
 
 1. **Residual.**  The model runs from drive start to the end of the record at its operating
    point; it is aligned in time with the record by cross-correlation.
+   **Hardware identification** (:mod:`cosim.correlation.identify`): the nominal parameters that shape
+   the transfer to Tz (torque constant, flexspline stiffness and damping, detent) are fitted to the
+   lines the nominal model already predicts, within their datasheet spreads, and kept only if they
+   pass the same kind of falsification as an effect; each added line effect is then refitted jointly
+   with them.
 2. **Detect.**  A residual line stands above the record's running-median floor by the Rayleigh
    threshold of a family-wise false-alarm probability (:func:`spectral.detection_threshold`) and
    above the model by three noise amplitudes and 25 %.
