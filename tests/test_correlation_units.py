@@ -106,3 +106,99 @@ def test_catalogue_labels_are_unique_and_harmonic_orders_follow_the_coil_symmetr
     labels = [e.label() for e in catalogue()]
     assert len(labels) == len(set(labels))
     assert harmonic_orders(3) == (4,) and harmonic_orders(5) == (4,) and harmonic_orders(4) == (3, 5)
+
+
+def _linear_transfer(rng, n_lines=8, noise=1.0):
+    """Weighted residuals of a linearised transfer: 3 parameters (ln scale), delay, unit-variance noise."""
+    freqs = np.linspace(40.0, 400.0, n_lines)
+    w = np.full(n_lines, 30.0)  # lines at 3 % model-form floor
+    jac = np.column_stack([np.concatenate([w * rng.normal(0, 1.5, n_lines), w * rng.normal(0, 1.0, n_lines)])
+                           for _ in range(3)])
+    from cosim.correlation.identify import delay_column
+
+    return freqs, jac, delay_column(freqs, w), noise
+
+
+def test_identification_recovers_the_parameters_that_pay_and_leaves_the_others():
+    """Two parameters truly off (ln 0.15 and -0.12), one not: the subset chosen by BIC is the two,
+    each within 3 of its standard errors of the truth, over 50 draws in at least 45."""
+    from cosim.correlation.identify import best_subset
+
+    rng = np.random.default_rng(7)
+    good = 0
+    for _ in range(50):
+        freqs, jac, dcol, noise = _linear_transfer(rng)
+        truth = np.array([0.15, -0.12, 0.0])
+        r0 = -(jac @ truth + dcol * 0.05) + rng.normal(0, noise, len(dcol))
+        lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
+        base, best = best_subset(jac, r0, dcol, lo, hi)
+        if best.subset == (0, 1):
+            err = np.abs(best.x - truth[:2]) / np.sqrt(np.diag(best.cov))
+            good += bool(np.all(err < 3.0))
+    assert good >= 45
+
+
+def test_identification_of_a_nominal_record_changes_nothing():
+    """Nothing off nominal: no subset pays the BIC threshold (6, with the look-elsewhere term of the subset
+    search) in at least 95 of 100 draws."""
+    from cosim.correlation.identify import best_subset, subset_search
+
+    rng = np.random.default_rng(8)
+    false = 0
+    for _ in range(100):
+        freqs, jac, dcol, noise = _linear_transfer(rng)
+        r0 = -dcol * 0.03 + rng.normal(0, noise, len(dcol))
+        lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
+        base, best = best_subset(jac, r0, dcol, lo, hi)
+        false += bool(best.subset) and best.bic - base.bic + subset_search(3, len(best.subset)) <= -6.0
+    assert false <= 5
+
+
+def test_identification_is_robust_to_a_line_an_effect_moves():
+    """One line's amplitude moved by an undeclared effect (+60 %, 20 expected errors): the robust fit's
+    parameters stay within 3 standard errors of the truth."""
+    from cosim.correlation.identify import fit_subset
+
+    rng = np.random.default_rng(9)
+    freqs, jac, dcol, noise = _linear_transfer(rng, n_lines=10)
+    truth = np.array([0.1, -0.1, 0.05])
+    r0 = -(jac @ truth) + rng.normal(0, noise, len(dcol))
+    r0[3] += 30.0 * math.log(1.6)
+    lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
+    f = fit_subset(jac, r0, dcol, (0, 1, 2), lo, hi)
+    assert np.all(np.abs(f.x - truth) < 3 * np.sqrt(np.diag(f.cov)))
+
+
+def test_line_delay_is_found_past_a_phase_wrap():
+    """A 1.86 ms delay wraps the 400 and 450 Hz lines past pi: the grid search finds it within one
+    grid step (10 us), with 0.1 rad of phase noise on each line."""
+    from cosim.correlation.identify import best_delay
+
+    rng = np.random.default_rng(10)
+    lines = np.array([50.0, 100.0, 150.0, 200.0, 400.0, 450.0])
+    tau = 1.86e-3
+    q = np.exp(2j * np.pi * lines * tau + 1j * rng.normal(0, 0.1, len(lines))) * (1 + 0.05 * rng.normal(size=6))
+    assert best_delay(q, lines, np.ones(len(lines))) == pytest.approx(tau, abs=1e-5 + 0.1 / (2 * np.pi * 450))
+
+
+def test_identification_intervals_cover_with_model_form_error():
+    """Each line's transfer is off by a model-form error of 10 % (three times the weights' 3 % floor, the
+    same on both windows: not noise): the 95 % interval (larger of statistical and jackknife variance)
+    covers the true parameters in at least 90 % of 200 draws (binomial 3 sigma below 95 %)."""
+    from scipy import stats as st
+
+    from cosim.correlation.identify import fit_subset, jackknife_var
+
+    rng = np.random.default_rng(11)
+    hits = total = 0
+    for _ in range(200):
+        freqs, jac, dcol, _ = _linear_transfer(rng)
+        truth = np.array([0.1, -0.08, 0.0])
+        r0 = -(jac @ truth) + 30.0 * rng.normal(0, 0.10, len(dcol))
+        lo, hi = np.full(3, math.log(0.5)), np.full(3, math.log(2.0))
+        f = fit_subset(jac, r0, dcol, (0, 1), lo, hi)
+        var = np.maximum(np.diag(f.cov), jackknife_var(jac, r0, dcol, (0, 1), lo, hi, None, "soft_l1"))
+        half = st.t.ppf(0.975, f.dof) * np.sqrt(var)
+        hits += int(np.sum(np.abs(f.x - truth[:2]) <= half))
+        total += 2
+    assert hits / total >= 0.90, hits / total

@@ -1,0 +1,417 @@
+"""Hardware identification: the nominal parameters that shape the transfer, fitted before any effect.
+
+Real hardware is off its datasheet (torque constant, flexspline stiffness, detent, damping).  Those
+parameters move the rotor's magnetic-stiffness resonance and the output-body resonance, and with
+them the gain and phase of the transfer from every effect to Tz.  An effect fitted through a wrong
+transfer comes out with the wrong size or sign (docs/correlation.md, Benchmark).  So the loop first
+identifies them, from evidence the nominal model already predicts:
+
+- **evidence**: the strong record lines that are drive orders and that the nominal model produces
+  too (both at least 10 times the floor).  Per line the complex ratio model / record gives two
+  residuals, ``ln|m/d|`` and ``arg(m/d)`` (rad), weighted by the line's signal-to-noise; a residual
+  delay ``tau`` of the facility chain (phase ``-2 pi f tau``) is a nuisance parameter of every fit.
+- **fit**: one sensitivity run per parameter (a step in its logarithm) gives the Jacobian; every
+  subset of the parameters is fitted by bounded robust least squares (``soft_l1``: a line that an
+  undeclared effect moves is an outlier of the transfer, it must not drag the parameters), each
+  within its physical bounds (datasheet spread, :data:`HARDWARE`), and the subset with the lowest
+  Bayesian information criterion is kept (a parameter enters only when the record pays for it).
+  Chord steps with the same Jacobian refine it.
+- **falsify**: like an effect (:mod:`cosim.correlation.falsify`): no value on a bound, the verified
+  BIC drop (full-length run, aligned anew) beyond the threshold, the held-out part explains at least
+  ``held_out_ratio`` of the share the fit window explains, and the whole-record errors do not get
+  worse.  The result is reported as ``parameter_updates`` with 95 % intervals (multiplicative:
+  the fit is in log-parameters; Student's t for the residual's degrees of freedom).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import optimize, stats
+
+from cosim.correlation import criteria, falsify
+
+if TYPE_CHECKING:
+    from cosim.correlation.loop import Accepted, Correlator
+    from cosim.correlation.residual import Evaluation
+
+ROBUST_SCALE = 3.0   # soft_l1 scale of the weighted residuals: 3 expected errors (beyond it a line is an outlier)
+MODEL_FLOOR = 0.03   # relative error of a line below which the weight saturates (model form)
+MIN_LINES = 3        # lines the evidence needs (6 residuals for up to 4 parameters + delay)
+MAX_LINES = 12
+SUBSET_MARGIN = 2.0  # BIC a parameter must add to enter the subset
+
+
+@dataclass(frozen=True)
+class HardwareParameter:
+    """A nominal parameter identified from the record.
+
+    Attributes
+    ----------
+    role, name : unit role and parameter name.
+    bounds : factors on the nominal value (physical range: the datasheet spread, see :data:`HARDWARE`).
+    step : step of the sensitivity run in ln(value).
+    why : what the bounds rest on (report).
+    """
+
+    role: str
+    name: str
+    bounds: tuple[float, float]
+    step: float
+    why: str
+
+
+# the datasheet (scenarios/params/septa24_nominal.toml) gives 1-sigma spreads: Km 5 %, stiffness 10 %, detent 20 %;
+# bounds are wide enough for a unit that passed its acceptance test, no wider
+HARDWARE = (
+    HardwareParameter("motor", "torque_constant", (0.7, 1.3), math.log(1.05),
+                      "torque constant: sets the rotor's magnetic stiffness Km I Nr (+-30 %: 6 sigma of 5 %)"),
+    HardwareParameter("hd", "stiffness", (0.7, 1.3), math.log(1.05),
+                      "flexspline stiffness: sets the output-body resonance (+-30 %: 3 sigma of 10 %)"),
+    HardwareParameter("hd", "structural_damping", (0.5, 2.0), math.log(1.25),
+                      "flexspline damping: not on the datasheet, a factor 2 either way"),
+    HardwareParameter("motor", "detent_torque", (0.4, 1.6), math.log(1.05),
+                      "detent amplitude: the full-step line's source (+-60 %: 3 sigma of 20 %)"),
+)
+
+
+@dataclass
+class SubsetFit:
+    """A bounded robust fit of some parameters (indices ``subset``), the always-fitted coordinates of an
+    effect (``extra``, unbounded) and the delay nuisance."""
+
+    subset: tuple[int, ...]
+    x: np.ndarray            # ln(value / current value) of the subset's parameters
+    extra: np.ndarray        # steps of the effect's coordinates
+    tau: float               # s, residual delay
+    resid: np.ndarray        # weighted residuals after the fit (linearised)
+    bic: float
+    cov: np.ndarray          # covariance of (x, extra) (statistical, from the weighted Jacobian)
+    dof: int
+    on_bound: bool = False
+
+
+def delay_column(freqs: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Jacobian column of the delay nuisance: ``arg`` of the model line moves by ``-2 pi f tau`` (tau in ms)."""
+    n = len(freqs)
+    return np.concatenate([np.zeros(n), -2e-3 * np.pi * np.asarray(freqs)]) * np.concatenate([weights, weights])
+
+
+def fit_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[int, ...], lo: np.ndarray,
+               hi: np.ndarray, extra: np.ndarray | None = None, loss: str = "soft_l1") -> SubsetFit:
+    """Bounded robust linear least squares ``r0 + J[:, subset] x + E e + dcol tau`` (weighted residuals).
+
+    Parameters
+    ----------
+    jac : (m, p) weighted Jacobian per unit ln(parameter).
+    r0 : (m,) weighted residuals of the current model.
+    dcol : (m,) weighted Jacobian column of the delay (per ms).
+    subset : indices of the parameters fitted (others stay).
+    lo, hi : (p,) bounds of ln(value / current value).
+    extra : (m, q) weighted Jacobian of coordinates always fitted, unbounded (an effect's), or None.
+    loss : ``soft_l1`` (robust: lines an undeclared effect moves) or ``linear`` (every line is modelled).
+    """
+    sub = list(subset)
+    ex = np.zeros((len(r0), 0)) if extra is None else extra
+    a = np.column_stack([jac[:, sub], ex, dcol])
+    k = a.shape[1]
+    q = ex.shape[1]
+    lb = np.concatenate([lo[sub], np.full(q, -np.inf), [-5.0]])
+    ub = np.concatenate([hi[sub], np.full(q, np.inf), [5.0]])
+    x0 = np.clip(np.zeros(k), lb + 1e-9, ub - 1e-9)
+    sol = optimize.least_squares(lambda x: r0 + a @ x, x0, jac=lambda x: a, bounds=(lb, ub), loss=loss,
+                                 f_scale=ROBUST_SCALE, method="trf")
+    res = r0 + a @ sol.x
+    dof = max(len(res) - k, 1)
+    s2 = max(float(np.sum(res ** 2)) / dof, 1.0)  # weights are 1/noise: unit variance is the noise's
+    try:
+        cov = s2 * np.linalg.inv(a.T @ a)
+    except np.linalg.LinAlgError:
+        cov = np.full((k, k), np.inf)
+    ns = len(sub)
+    span = hi[sub] - lo[sub]
+    xs = sol.x[:ns]
+    on = bool(np.any((xs - lo[sub] < falsify.ON_BOUND * span) | (hi[sub] - xs < falsify.ON_BOUND * span)))
+    return SubsetFit(tuple(sub), xs, sol.x[ns:ns + q], float(sol.x[-1]) * 1e-3, res, criteria.bic(res, k),
+                     cov[:-1, :-1], dof, on)
+
+
+def best_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                extra: np.ndarray | None = None, loss: str = "soft_l1") -> tuple[SubsetFit, SubsetFit]:
+    """The fit without parameters (delay and ``extra`` only) and the subset of parameters with the lowest
+    BIC whose values are not on a bound (a bounded fit that hits its bound is not identified), a larger
+    subset entering only by :data:`SUBSET_MARGIN`.  Exhaustive, smallest subsets first: at most 2^4 - 1."""
+    p = jac.shape[1]
+    base = fit_subset(jac, r0, dcol, (), lo, hi, extra, loss)
+    best = base
+    for size in range(1, p + 1):
+        for sub in itertools.combinations(range(p), size):
+            if not np.all(np.isfinite(jac[:, list(sub)])) or np.any(np.abs(jac[:, list(sub)]).sum(axis=0) == 0):
+                continue
+            f = fit_subset(jac, r0, dcol, sub, lo, hi, extra, loss)
+            # a larger subset must beat the best smaller one by positive evidence (BIC 2, Kass & Raftery):
+            # with a dozen residuals, ln n alone lets a third parameter in one time in ten
+            if not f.on_bound and f.bic < best.bic - (SUBSET_MARGIN if len(sub) > len(best.subset) else 0.0):
+                best = f
+    return base, best
+
+
+def jackknife_var(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[int, ...], lo: np.ndarray,
+                  hi: np.ndarray, extra: np.ndarray | None, loss: str) -> np.ndarray:
+    """Leave-one-line-out (jackknife) variance of the fitted ``(x, extra)``: ``(n-1)/n sum (t_i - t_mean)^2``.
+
+    The statistical covariance treats the lines' errors as independent noise; a model-form error is
+    not noise (the emulated hardware's friction law or damping law moves some lines and not others),
+    and a parameter is only as certain as the lines agree on it.  Rows ``i`` and ``i + n`` of the
+    residual vector are line ``i``'s log-amplitude and phase.
+    """
+    n = len(r0) // 2
+    if n < 3:
+        return np.full(len(subset) + (0 if extra is None else extra.shape[1]), np.inf)
+    fits = []
+    for i in range(n):
+        keep = np.ones(2 * n, dtype=bool)
+        keep[[i, i + n]] = False
+        f = fit_subset(jac[keep], r0[keep], dcol[keep], subset, lo, hi, None if extra is None else extra[keep], loss)
+        fits.append(np.concatenate([f.x, f.extra]))
+    t = np.asarray(fits)
+    return (n - 1) / n * np.sum((t - t.mean(axis=0)) ** 2, axis=0)
+
+
+def best_delay(q: np.ndarray, lines, w: np.ndarray, span: float = 5e-3, step: float = 1e-5) -> float:
+    """Delay (s) that best aligns the phases of the ratios ``q`` (model / record): the grid point of
+    ``[-span, span]`` maximising ``sum w^2 cos(arg q - 2 pi f tau)``.  A grid, not a linear fit: a
+    delay of 2 ms wraps the phase of a 400 Hz line past pi."""
+    taus = np.arange(-span, span + step / 2, step)
+    ph = np.angle(q)[None, :] - 2 * np.pi * np.asarray(lines)[None, :] * taus[:, None]
+    return float(taus[int(np.argmax((np.asarray(w) ** 2 * np.cos(ph)).sum(axis=1)))])
+
+
+def subset_search(p: int, size: int) -> float:
+    """Look-elsewhere term of a subset of ``size`` parameters chosen among the ``C(p, size)`` of that size
+    (:func:`cosim.correlation.criteria.look_elsewhere`): the search is a choice among alternatives."""
+    return criteria.look_elsewhere(math.comb(p, size)) if size else 0.0
+
+
+@dataclass
+class Identification:
+    """What the stage found (kept on the loop, reported as ``parameter_updates``)."""
+
+    names: list[tuple[str, str]]
+    before: dict[str, float]
+    after: dict[str, float]
+    intervals: dict[str, list[float]]
+    delta_bic: float
+    fit_fraction: float
+    held_fraction: float
+    lines: list[float] = field(default_factory=list)
+    why: dict[str, str] = field(default_factory=dict)
+
+
+class HardwareIdentification:
+    """The stage (module docstring): ``run(ctx, cur)`` returns the updated evaluation, or ``cur``."""
+
+    def __init__(self, parameters: tuple[HardwareParameter, ...] = HARDWARE):
+        self.parameters = parameters
+
+    # --- evidence --------------------------------------------------------------------------------
+    def evidence_lines(self, ctx: Correlator, cur: Evaluation) -> list[float]:
+        """Strong record lines that are drive orders and that the nominal model produces (both 10x floor)."""
+        strong = ctx.strong_lines(count=2 * MAX_LINES)
+        d = np.abs(ctx.record_lines(strong))
+        m = np.abs(ctx.model_lines(cur, strong))
+        fl = ctx.line_floor(strong)
+        ok = [f for f, a, b, e in zip(strong, d, m, fl, strict=True)
+              if a > 10 * e and b > 10 * e and ctx.drive.order_of(f, ctx.tol_hz) is not None]
+        return sorted(ok[:MAX_LINES])
+
+    def weights(self, ctx: Correlator, lines: list[float], part: str = "fit") -> np.ndarray:
+        """1 / expected error of ``ln|.|`` and ``arg`` of a line: its relative noise, not below the
+        model-form floor :data:`MODEL_FLOOR` (a line 100x above the floor does not know its transfer
+        to 1 %)."""
+        d = np.abs(ctx.record_lines(lines, part))
+        return 1.0 / np.maximum(ctx.line_noise(lines, part) / np.maximum(d, 1e-300), MODEL_FLOOR)
+
+    def ratio(self, ctx: Correlator, ev: Evaluation, lines: list[float], part: str = "fit") -> np.ndarray:
+        """Complex ratio model / record of the lines."""
+        return ctx.model_lines(ev, lines, part) / ctx.record_lines(lines, part)
+
+    def residual(self, q: np.ndarray, lines: list[float], w: np.ndarray, tau: float = 0.0) -> np.ndarray:
+        """Weighted ``[ln|q|, arg(q exp(-2 pi i f tau))]`` (phase wrapped to (-pi, pi]) of the ratios ``q``, with
+        the model delayed by ``tau`` (s) more."""
+        qq = q * np.exp(-2j * np.pi * np.asarray(lines) * tau)
+        return np.concatenate([np.log(np.abs(qq)) * w, np.angle(qq) * w])
+
+    def delay_free(self, q: np.ndarray, lines: list[float], w: np.ndarray) -> tuple[np.ndarray, float]:
+        """Residual at the best delay (the delay is the facility's, not the hardware's), and that delay (s)."""
+        tau = best_delay(q, lines, w)
+        dcol = delay_column(np.asarray(lines), w)
+        r = self.residual(q, lines, w, tau)
+        step = -float(dcol @ r) / float(dcol @ dcol) if float(dcol @ dcol) > 0 else 0.0  # linear, per ms
+        tau += 1e-3 * step
+        return self.residual(q, lines, w, tau), tau
+
+    # --- the stage -------------------------------------------------------------------------------
+    def run(self, ctx: Correlator, cur: Evaluation) -> tuple[Evaluation, Identification | None]:
+        """Before the effect search: the hardware's parameters alone, on the lines the nominal model predicts."""
+        return self._stage(ctx, cur, None)
+
+    def joint(self, ctx: Correlator, cur: Evaluation, acc: Accepted) -> tuple[Evaluation, Identification | None]:
+        """After an effect is added: its coordinates and the hardware's parameters refitted together, its own
+        lines added to the evidence.  An effect's line near a resonance carries the resonance's phase (an
+        offset or a gain error has a fixed sign in the drive's angle), which the nominal lines may not."""
+        if acc.proposal.effect.coordinates(ctx, {**cur.params, **acc.proposal.fixed}) is None:
+            return cur, None
+        return self._stage(ctx, cur, acc)
+
+    def _stage(self, ctx: Correlator, cur: Evaluation, acc: Accepted | None
+               ) -> tuple[Evaluation, Identification | None]:
+        what = "hardware identification" if acc is None else f"joint refit with {acc.proposal.effect.label()}"
+        params = [p for p in self.parameters if p.role in ctx.roles and ctx.nominal(p.role, p.name) > 0]
+        lines = self.evidence_lines(ctx, cur)
+        if acc is not None:  # the effect's own lines, where the record shows them
+            sig = [f for f in acc.proposal.signature if ctx.s.f_min <= f <= ctx.f_hi]
+            d = np.abs(ctx.record_lines(sig)) if sig else np.array([])
+            for f, a in zip(sig, d, strict=True):
+                if a > 10 * float(ctx.line_floor([f])[0]) and all(abs(f - g) > ctx.tol_hz for g in lines):
+                    lines.append(f)
+            lines.sort()
+        if len(lines) < MIN_LINES or not params:
+            ctx.say(f"{what}: {len(lines)} lines the model predicts (< {MIN_LINES}): not identified")
+            return cur, None
+        w = self.weights(ctx, lines)
+        dcol = delay_column(np.asarray(lines), w)
+        q0 = self.ratio(ctx, cur, lines)
+        tau0 = best_delay(q0, lines, w)  # phases wrap: the linear delay column only refines this
+        r0 = self.residual(q0, lines, w, tau0)
+        keys = [f"{ctx.roles[p.role]}.{p.name}" for p in params]
+        cur_v = np.array([ctx.value(p.role, p.name, cur.params) for p in params])
+        nom = np.array([ctx.nominal(p.role, p.name) for p in params])
+        steps = np.array([p.step for p in params])
+        variants = [{**cur.params, k: v * math.exp(st)} for k, v, st in zip(keys, cur_v, steps, strict=True)]
+        theta, csteps, eff = np.zeros(0), [], None
+        if acc is not None:
+            eff, prop = acc.proposal.effect, acc.proposal
+            theta, csteps = eff.coordinates(ctx, {**cur.params, **prop.fixed})
+            variants += eff.variants(ctx, prop, cur)
+        evs = ctx.evaluate_many(variants)
+        cols = [self.residual(self.ratio(ctx, e, lines) / q0, lines, w) for e in evs]  # changes, wrap-free
+        jac = np.column_stack([c / st for c, st in zip(cols[:len(params)], steps, strict=True)])
+        extra = np.column_stack([c / st for c, st in zip(cols[len(params):], csteps, strict=True)]) \
+            if acc is not None else None
+        lo = np.log(nom * np.array([p.bounds[0] for p in params]) / cur_v)
+        hi = np.log(nom * np.array([p.bounds[1] for p in params]) / cur_v)
+        # before any effect, a line an undeclared effect moves is an outlier of the transfer (robust loss); in
+        # the joint refit the effect's lines are modelled, and the criterion is on the squares it minimises
+        loss = "soft_l1" if acc is None else "linear"
+        base, best = best_subset(jac, r0, dcol, lo, hi, extra, loss)
+        # the linearised prediction ranks and gates (its first-order step over +-20 % is rough); the verified
+        # criterion, after the chord steps, pays the look-elsewhere term of the subset search too
+        ctx.say(f"{what} on {len(lines)} lines {[round(f, 2) for f in lines]} Hz: predicted dBIC "
+                f"{best.bic - base.bic:+.1f} for {[params[i].name for i in best.subset]}")
+        if not best.subset or best.bic - base.bic > -ctx.s.bic_threshold:
+            ctx.say(f"{what}: no nominal parameter pays for itself; they stay")
+            return cur, None
+        sub = list(best.subset)
+        x, e, tau = best.x.copy(), best.extra.copy(), best.tau
+        q = len(theta)
+
+        def assemble(x, e):
+            out = {**cur.params, **{keys[i]: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}}
+            if eff is not None:
+                out.update(eff.from_coordinates(ctx, theta + e, acc.proposal.fixed)[0])
+            return out
+
+        # chord steps with the first Jacobian: the transfer is not linear over +-20 % of Km
+        a = np.column_stack([jac[:, sub], extra, dcol]) if extra is not None else np.column_stack([jac[:, sub], dcol])
+        for _ in range(2):
+            r = self.residual(self.ratio(ctx, ctx.evaluate_many([assemble(x, e)])[0], lines), lines, w, tau0 + tau)
+            lb = np.concatenate([lo[sub] - x, np.full(q, -np.inf), [-5.0]])
+            ub = np.concatenate([hi[sub] - x, np.full(q, np.inf), [5.0]])
+            sol = optimize.least_squares(lambda z, r=r: r + a @ z, np.clip(np.zeros(a.shape[1]), lb + 1e-9,
+                                         ub - 1e-9), jac=lambda z: a, bounds=(lb, ub), loss=loss,
+                                         f_scale=ROBUST_SCALE)
+            x, e = x + sol.x[:len(sub)], e + sol.x[len(sub):len(sub) + q]
+            tau += 1e-3 * sol.x[-1]
+            if np.all(np.abs(sol.x[:len(sub)]) < 0.005) and np.all(np.abs(sol.x[len(sub):-1]) <= 0.02 * np.maximum(
+                    np.abs(theta + e), np.asarray(csteps) * 0.05)):
+                break
+        values = {params[i].name: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}
+        new = assemble(x, e)
+        bounds = {params[i].name: (float(nom[i] * params[i].bounds[0]), float(nom[i] * params[i].bounds[1]))
+                  for i in sub}
+        reason = falsify.out_of_bounds(bounds, values)
+        eff_values, eff_std = {}, {}
+        if eff is not None:
+            cov_e = best.cov[len(sub):, len(sub):].copy()
+            jk = jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss)[len(sub):]
+            # scale the coordinates' covariance so that no diagonal term is below the lines' disagreement
+            scale = float(np.max(jk / np.maximum(np.diag(cov_e), 1e-300))) if len(jk) else 1.0
+            cov_e *= max(scale, 1.0)
+            _, eff_values, eff_std = eff.from_coordinates(ctx, theta + e, acc.proposal.fixed, cov_e)
+            reason = reason or falsify.out_of_bounds(eff.bounds(ctx), eff_values)
+        ev = None
+        if reason is None:
+            # aligned by the phases of the lines it predicts, not by cross-correlation: a strong line the
+            # model still lacks (the effect not yet fitted) would pull a cross-correlation off
+            ev = ctx.evaluate(new)
+            after_fit, tau_ev = self.delay_free(self.ratio(ctx, ev, lines), lines, w)
+            old_delay, ctx.delay = ctx.delay, ctx.delay + tau_ev
+            ev = ctx.evaluate(new)  # the same run (cached), sampled at the delay the lines give
+            ctx.delay = old_delay
+            before_fit, _ = self.delay_free(q0, lines, w)
+            dbic = criteria.bic(after_fit, len(sub) + q + 1) - criteria.bic(before_fit, q + 1) + \
+                subset_search(len(params), len(sub))
+            if dbic > -ctx.s.bic_threshold:
+                reason = (f"verified dBIC {dbic:+.1f} (look-elsewhere over the subsets included) does not pay for "
+                          f"its {len(sub)} parameters")
+        if reason is None:
+            frac = self._explained(ctx, cur, ev, lines, "fit")
+            held = self._explained(ctx, cur, ev, lines, "held")
+            if frac <= 0 or held < ctx.s.held_out_ratio * frac:
+                reason = (f"it explains {100 * held:.0f} % of the lines' mismatch on the held-out part against "
+                          f"{100 * frac:.0f} % in the fit window: it does not carry")
+        if reason is None:
+            reason = falsify.whole_record_reason(ctx, cur, ev, nrmse_test=True, band_test=False) or \
+                falsify.band_error_reason(ctx, cur, ev)
+        label = ", ".join(f"{k} = {v:.4g}" for k, v in {**values, **eff_values}.items())
+        if reason is not None:
+            ctx.rejected.append({"label": what, "name": "hardware_identification", "values": values,
+                                 "reason": reason, "signature_hz": []})
+            ctx.say(f"{what} {{{label}}} rejected: {reason}")
+            return cur, None
+        t = float(stats.t.ppf(0.975, best.dof))
+        # the larger of the statistical variance and the lines' disagreement (jackknife over the lines)
+        var = np.maximum(np.diag(best.cov), jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss))
+        intervals = {}
+        for j, i in enumerate(sub):
+            half = t * math.sqrt(max(float(var[j]), 0.0))
+            v = values[params[i].name]
+            intervals[params[i].name] = [v * math.exp(-half), v * math.exp(half)]
+        if acc is not None:  # the effect now carries the joint fit's values and uncertainty
+            f = acc.fit
+            f.params, f.values, f.std, f.dof = new, {**f.values, **eff_values}, {**f.std, **eff_std}, best.dof
+        ident = Identification([(params[i].role, params[i].name) for i in sub],
+                               {params[i].name: float(nom[i]) for i in sub}, values, intervals, dbic, frac, held,
+                               lines, {params[i].name: params[i].why for i in sub})
+        label = ", ".join(f"{k} = {v:.4g} [{intervals[k][0]:.4g}, {intervals[k][1]:.4g}]" for k, v in values.items())
+        ctx.say(f"{what}: identified {{{label}}}{' with ' + _short(eff_values) if eff_values else ''} (verified "
+                f"dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of the lines' mismatch in the fit window, "
+                f"{100 * held:.0f} % held out)")
+        return ev, ident
+
+    def _explained(self, ctx: Correlator, before: Evaluation, after: Evaluation, lines: list[float], part: str
+                   ) -> float:
+        """Share of the lines' weighted mismatch (delay removed) that the update removes on ``part``."""
+        w = self.weights(ctx, lines, part)
+        e0 = float(np.sum(self.delay_free(self.ratio(ctx, before, lines, part), lines, w)[0] ** 2))
+        e1 = float(np.sum(self.delay_free(self.ratio(ctx, after, lines, part), lines, w)[0] ** 2))
+        return 1.0 - e1 / e0 if e0 > 0 else 0.0
+
+
+def _short(values: dict) -> str:
+    return "{" + ", ".join(f"{k} = {v:.4g}" for k, v in values.items()) + "}"
