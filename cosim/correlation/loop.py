@@ -156,12 +156,9 @@ class Correlator:
         unit = self.roles.get(role)
         if unit is None:
             return 0.0
-        v = self.scenario.units[unit].parameters.get(name)
-        if v is None:
-            from fmpy import read_model_description
+        from cosim.fmi.description import scenario_nominal
 
-            md = read_model_description(str(self.scenario.units[unit].fmu), validate=False)
-            v = next((var.start for var in md.modelVariables if var.name == name), None)
+        v = scenario_nominal(self.scenario, unit, name)
         try:
             return float(v) if v is not None else 0.0
         except (TypeError, ValueError):

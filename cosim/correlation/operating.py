@@ -15,8 +15,6 @@ from cosim.analysis.records import Record
 from cosim.errors import InputError
 from cosim.model.scenario import Scenario
 
-ROLE_MODELS = {"sade": "Sade", "motor": "StepperMotor", "hd": "HarmonicDrive", "slip_ring": "SlipRing",
-               "loads": "InterfaceLoads", "solar_array": "SolarArray"}
 CONFIGURATIONS = {"breadboard": "breadboard.toml"}
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
 MODES = ("microstep", "fullstep_current", "fullstep_voltage")
