@@ -33,7 +33,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import optimize, stats
 
-from cosim.correlation import criteria, falsify
+import cosim.correlation.criteria as criteria
+import cosim.correlation.falsify as falsify
 
 if TYPE_CHECKING:
     from cosim.correlation.loop import Accepted, Correlator

@@ -33,8 +33,9 @@ from pathlib import Path
 import numpy as np
 from scipy import signal
 
+import cosim.correlation.criteria as criteria
+import cosim.correlation.falsify as falsify
 from cosim.analysis.records import Record
-from cosim.correlation import criteria, falsify
 from cosim.correlation.effects import BearingGeometry, DriveFrequencies, Effect, Fit, Proposal, catalogue
 from cosim.correlation.fit import transfer_error
 from cosim.correlation.identify import HardwareIdentification, Identification

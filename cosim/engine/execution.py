@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cosim.engine import steploop
+import cosim.engine.steploop as steploop
 from cosim.engine.algorithms import algorithm_class
 from cosim.engine.observers import BondLedger, BondMonitor, Progress, Recorder
 from cosim.engine.wiring import Wiring

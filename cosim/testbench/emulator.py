@@ -133,7 +133,7 @@ import numpy as np
 from scipy import signal
 
 import cosim
-from cosim.testbench import emulator_core
+import cosim.testbench.emulator_core as emulator_core
 from cosim.testbench.record_io import Facility, TestPoint, write_record
 
 PARAMS_FILE = Path(cosim.__file__).resolve().parents[1] / "scenarios" / "params" / "septa24_nominal.toml"
