@@ -73,6 +73,7 @@ def test_no_file_over_about_600_lines():
 
 def test_nothing_refers_outside_the_checkout():
     outside = ("../" + "shared", "DESIGN" + ".md")  # written in two parts so that this file passes its own test
-    for path in [*PKG.rglob("*.py"), *(ROOT / "tests").glob("*.py"), *(ROOT / "docs").rglob("*.md"), ROOT / "README.md"]:
+    files = [*PKG.rglob("*.py"), *(ROOT / "tests").glob("*.py"), *(ROOT / "docs").rglob("*.md"), ROOT / "README.md"]
+    for path in files:
         text = path.read_text()
         assert not any(o in text for o in outside), path
