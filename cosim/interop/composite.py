@@ -24,8 +24,9 @@ composite takes that many internal macro steps per doStep.
 
 Step-rate command semantics: a change takes effect at the next controller sample of the SADE.
 The SADE computes its electrical angle from absolute time (``theta = pi/2 (s0 + f t)``), so the
-composite re-bases the angle origin so that the angle is continuous at that sample (no jump);
-this touches the SADE's private attributes ``_s0, _srd, _fwd`` (docs/interoperability.md).
+SADE, run with ``motion_command = "input"``, integrates the commanded rate from its own inputs
+``step_rate_command`` / ``direction_command``, so the angle is continuous at that sample (no jump;
+docs/interoperability.md); the composite touches no private attribute of a unit.
 """
 
 from __future__ import annotations

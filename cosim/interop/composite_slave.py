@@ -108,6 +108,10 @@ class SADA(Fmi2Slave):
                 setter=(lambda v, i=inst, n=name, c=CASTS[vtype]: setattr(i, n, c(v)))))
         sade = cfg["sade"]
         self._sade = units[sade].inst if sade else None
+        if self._sade is not None:
+            if not hasattr(self._sade, "motion_command"):
+                raise ValueError("this SADE version has no command inputs (step_rate_command, direction_command)")
+            self._sade.motion_command = "input"  # the composite's commands drive it through its inputs
         start = cfg["command_start"]
         self.step_rate_command = float(self._sade.step_rate if start[0] is None else start[0]) if sade else 0.0
         self.direction_command = float(self._sade.direction if start[1] is None else start[1]) if sade else 1.0
@@ -133,8 +137,12 @@ class SADA(Fmi2Slave):
 
     def exit_initialization_mode(self):
         if self._sade is not None:
+            # the start command is the SADE's rate parameter (the steady start and the angle origin use
+            # it) and its first command input; later commands go through its inputs only
             self._sade.step_rate = float(self.step_rate_command)
             self._sade.direction = 1 if self.direction_command >= 0.0 else -1
+            self._sade.step_rate_command = float(self.step_rate_command)
+            self._sade.direction_command = float(self.direction_command)
         for e in self._list:
             e.inst.exit_initialization_mode()
         Y = self._Y
@@ -224,22 +232,13 @@ class SADA(Fmi2Slave):
                                          f"{t + h:.6g} s")
 
     def _apply_commands(self):
+        """Hand the composite's command inputs to the SADE's own inputs (motion_command = input): the
+        SADE integrates the commanded rate into its electrical angle, continuous at the first
+        controller sample of the step (fmus_src/sade.py ``_command``)."""
         cmd = (float(self.step_rate_command), float(self.direction_command))
         if cmd == self._cmd:
             return
-        s = self._sade
-        if not all(hasattr(s, a) for a in ("_s0", "_srd", "_fwd", "_k", "_rate")):
-            raise ValueError("this SADE version does not accept run-time step-rate or direction changes")
-        rate, direction = cmd[0], (1 if cmd[1] >= 0.0 else -1)
-        new = rate * direction
-        # the SADE's angle is theta = pi/2 (s0 + f t): re-base s0 so that theta is continuous at
-        # the next controller sample, where the new rate takes effect
-        t_s = s._k / s._rate
-        s._s0 = s._s0 + (s._srd - new) * t_s
-        s._srd = new
-        s._fwd = direction > 0
-        s.step_rate = rate
-        s.direction = direction
+        self._sade.step_rate_command, self._sade.direction_command = cmd
         self._cmd = cmd
 
     def do_step(self, current_time, step_size):
