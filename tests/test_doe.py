@@ -276,6 +276,9 @@ def test_solar_array_changes_low_band_only(tmp_path, all_fmus):
     high = [float(r["Tz_20-500Hz_peak"]) for r in rows]
     assert max(low) / min(low) > 5.0, low
     assert max(high) / min(high) < 1.05, high
+    # the flight scenario's mask: a 0.4 s window resolves nothing below 12.5 Hz, so no run can pass
+    # its [0.01:1] Hz band (docs/analysis.md); summary.csv says so instead of a sentinel margin
+    assert all(r["Tz_status"] in ("fail", "not evaluated") and r["Tz_pass"] != "true" for r in rows), rows
     # overlay per band, waterfall, effects
     names = {p.name for p in res.figures}
     assert {"overlay_Tz_0-20Hz.png", "overlay_Tz_20-500Hz.png", "waterfall_Tz.png", "effects_Tz.png"} <= names

@@ -112,7 +112,7 @@ def summary_rows(plan: DoePlan, results: dict[int, dict]) -> tuple[list[str], li
         for lo, hi in bands:
             cols += [f"{ch}_{band_label(lo, hi)}_peak", f"{ch}_{band_label(lo, hi)}_rms"]
         if requirement is not None:
-            cols += [f"{ch}_pass", f"{ch}_worst_margin_db"]
+            cols += [f"{ch}_status", f"{ch}_pass", f"{ch}_worst_margin_db"]
     mot = plan.spec.motorization is not None
     if mot:
         cols += ["available_torque_Nm", "required_torque_Nm", "motorization_factor", "torque_margin",
@@ -136,6 +136,7 @@ def summary_rows(plan: DoePlan, results: dict[int, dict]) -> tuple[list[str], li
                 row[f"{ch}_{lab}_peak"] = b.get("peak")
                 row[f"{ch}_{lab}_rms"] = b.get("rms")
             if requirement is not None:
+                row[f"{ch}_status"] = c.get("status")  # pass | fail | not evaluated (docs/analysis.md)
                 row[f"{ch}_pass"] = c.get("pass")
                 row[f"{ch}_worst_margin_db"] = c.get("worst_margin_db")
         m = rep.get("motorization")
