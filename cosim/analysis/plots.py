@@ -88,6 +88,7 @@ def _time_figure(plt, name: str, unit: str, time: np.ndarray, x: np.ndarray, res
     if not dense:
         fig, ax = plt.subplots(figsize=(8, 3.5))
         ax.plot(time, x, lw=0.6)
+        ax.set_title(f"{title} {name}: time history".strip())
         axes = [ax]
     else:
         fig, axes = plt.subplots(2, 1, figsize=(8, 5.5))
@@ -101,8 +102,6 @@ def _time_figure(plt, name: str, unit: str, time: np.ndarray, x: np.ndarray, res
         ax.set_xlabel("time [s]")
         ax.set_ylabel(f"{name} [{unit}]")
         ax.grid(True, alpha=0.3)
-    if not dense:
-        axes[0].set_title(f"{title} {name}: time history".strip())
     if not np.any(x):
         axes[0].text(0.5, 0.5, "identically zero: nothing in the model produces this channel",
                      transform=axes[0].transAxes, ha="center", va="center")

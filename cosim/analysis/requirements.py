@@ -146,8 +146,13 @@ def verdicts(channel: str, f_a, a, f_p, p, req: Requirement, not_evaluated: str 
         out.append({"f_lo": lo, "f_hi": hi, "limit": float(limit), "level": level, "freq_hz": f_at,
                     "margin_db": margin, "status": status, "reason": reason if status != FAIL else None,
                     "resolved_from_hz": resolved_lo, "window_needed_s": needed,
-                    "pass": {PASS: True, FAIL: False}.get(status)})
+                    "pass": legacy_pass(status)})
     return out
+
+
+def legacy_pass(status: str | None) -> bool | None:
+    """The older schema's ``pass``: True / False, None when not evaluated (or no verdict)."""
+    return {PASS: True, FAIL: False}.get(status)
 
 
 def channel_status(v: list[dict]) -> tuple[str | None, float | None]:

@@ -19,7 +19,7 @@ import math
 import numpy as np
 from scipy import ndimage, signal
 
-from cosim.analysis.requirements import Requirement, channel_status, verdicts
+from cosim.analysis.requirements import Requirement, channel_status, legacy_pass, verdicts
 from cosim.errors import InputError
 
 DEFAULT_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 100.0), (100.0, 500.0))
@@ -160,7 +160,7 @@ def analyze_channel(x: np.ndarray, fs: float, bands=DEFAULT_BANDS, requirement: 
         status, worst = channel_status(v)
         res["verdicts"] = v
         res["status"] = status
-        res["pass"] = {"pass": True, "fail": False}.get(status)  # None: not evaluated or no mask axis
+        res["pass"] = legacy_pass(status)  # None: not evaluated or no mask axis
         res["worst_margin_db"] = worst
     res["_spectra"] = (f_a, a, f_p, p)
     return res

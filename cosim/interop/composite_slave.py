@@ -160,7 +160,6 @@ class SADA(Fmi2Slave):
             raise ValueError("initial outputs did not become consistent in 50 exchange passes")
         self._Y_prev[:] = Y
         self._started = True
-        self._cmd = (float(self.step_rate_command), float(self.direction_command))
 
     def _gather(self, e, extrapolate):
         if not e.src:
@@ -234,12 +233,9 @@ class SADA(Fmi2Slave):
     def _apply_commands(self):
         """Hand the composite's command inputs to the SADE's own inputs (motion_command = input): the
         SADE integrates the commanded rate into its electrical angle, continuous at the first
-        controller sample of the step (fmus_src/sade.py ``_command``)."""
-        cmd = (float(self.step_rate_command), float(self.direction_command))
-        if cmd == self._cmd:
-            return
-        self._sade.step_rate_command, self._sade.direction_command = cmd
-        self._cmd = cmd
+        controller sample of the step (fmus_src/sade.py ``_command``; an unchanged command changes nothing)."""
+        self._sade.step_rate_command = float(self.step_rate_command)
+        self._sade.direction_command = float(self.direction_command)
 
     def do_step(self, current_time, step_size):
         n = round(step_size / self._h)
@@ -257,7 +253,7 @@ class SADA(Fmi2Slave):
     def _get_fmu_state(self):
         return {"units": [e.inst._get_fmu_state() for e in self._list],
                 "in": [list(e.in_vals) for e in self._list], "Y": list(self._Y), "Y_prev": list(self._Y_prev),
-                "k": self._k, "cmd": getattr(self, "_cmd", None),
+                "k": self._k,
                 "commands": (self.step_rate_command, self.direction_command)}
 
     def _set_fmu_state(self, state):
@@ -267,5 +263,4 @@ class SADA(Fmi2Slave):
         self._Y[:] = state["Y"]
         self._Y_prev[:] = state["Y_prev"]
         self._k = state["k"]
-        self._cmd = state["cmd"]
         self.step_rate_command, self.direction_command = state["commands"]

@@ -51,13 +51,16 @@ def _variables(fmu: Path) -> frozenset[str] | None:
         return None
 
 
-def _set(sc, unit: str, name: str, value) -> None:
+def _set(sc, unit: str, name: str, value, declared: dict) -> None:
     """Set a derived parameter on a unit that declares it; a foreign unit without a steady start
-    (e.g. third_party/slip_ring_c) keeps its own start."""
+    (e.g. third_party/slip_ring_c) keeps its own start.  ``declared``: unit -> its FMU's variable
+    names, read once per :func:`apply_initial_state`."""
     if name in sc.units[unit].parameters:  # set by the scenario or an override: the user's value stays
         return
-    fmu = Path(sc.units[unit].fmu)
-    names = _variables(fmu) if fmu.is_file() else None
+    if unit not in declared:
+        fmu = Path(sc.units[unit].fmu)
+        declared[unit] = _variables(fmu) if fmu.is_file() else None
+    names = declared[unit]
     if names is None or name in names:
         sc.units[unit].parameters[name] = value
         sc.derived.add((unit, name))
@@ -90,26 +93,27 @@ def apply_initial_state(sc) -> None:
                          file=str(sc.path))
     shafts = {c.src_unit: c.dst_unit for c in sc.connections
               if c.kind == Kind.MOTION and c.direction == Direction.FORWARD}
+    declared: dict = {}  # unit -> variable names of its FMU
     for sade, motor in drives:
         f = float(_need(sc, sade, "step_rate")) * float(sc.units[sade].parameters.get("direction", 1))
         m = sc.units[motor].parameters
         w = 0.5 * math.pi * f / float(_need(sc, motor, "rotor_teeth"))
-        _set(sc, sade, "initial_state", "steady")
+        _set(sc, sade, "initial_state", "steady", declared)
         if "resistance" in m:
             t_ref = float(m.get("reference_temperature", 20.0))  # the motor's defaults: 20 degC, copper
             d_t = float(m.get("temperature", t_ref)) - t_ref
             _set(sc, sade, "coil_resistance",
-                 float(m["resistance"]) * (1.0 + float(m.get("resistance_tempco", 0.00393)) * d_t))
-        _set(sc, motor, "initial_state", "steady")
-        _set(sc, motor, "steady_speed", w)
+                 float(m["resistance"]) * (1.0 + float(m.get("resistance_tempco", 0.00393)) * d_t), declared)
+        _set(sc, motor, "initial_state", "steady", declared)
+        _set(sc, motor, "steady_speed", w, declared)
         unit, seen = motor, {motor}
         while unit in shafts and shafts[unit] not in seen:
             if "ratio" in sc.units[unit].parameters and unit != motor:
                 w /= float(sc.units[unit].parameters["ratio"])
             unit = shafts[unit]
             seen.add(unit)
-            _set(sc, unit, "initial_state", "steady")
-            _set(sc, unit, "steady_speed", w)
+            _set(sc, unit, "initial_state", "steady", declared)
+            _set(sc, unit, "steady_speed", w, declared)
 
 
 def derived_settle_time(sc) -> float | None:
