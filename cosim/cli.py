@@ -52,6 +52,8 @@ def cmd_run(args) -> int:
         overrides["experiment.algorithm"] = args.algorithm
     if args.step is not None:
         overrides["experiment.step"] = args.step
+    if args.real_time is not None:
+        overrides["experiment.real_time"] = args.real_time
     path = Path(args.scenario)
     if path.suffix.lower() == ".ssp":
         from cosim.interop.ssp import load_ssp
@@ -74,6 +76,13 @@ def cmd_run(args) -> int:
         top = r["lines"][0] if r["lines"] else None
         line = f", strongest line {top['amplitude']:.3g} {unit} at {top['freq_hz']:.4g} Hz" if top else ""
         print(f"  {ch}: rms {r['rms']:.3g} {unit}{line}" + (f", {verdict}" if verdict else ""))
+    rt = result.metadata.get("real_time")
+    if rt:
+        c = rt["interval_cost_s"]
+        print(f"  real time x{rt['factor']:g}: {rt['deadline_misses']} of {rt['deadlines']} deadlines missed "
+              f"(worst {rt['worst_lateness_s'] * 1e3:.3g} ms late); {rt['steps_per_deadline']} steps per deadline cost "
+              f"median {c['p50'] * 1e6:.3g} us, p99 {c['p99'] * 1e6:.3g} us, max {c['max'] * 1e6:.3g} us of a "
+              f"{rt['interval_budget_s'] * 1e6:.3g} us budget (load {rt['load']:.2f})")
     if not result.completed:
         print(f"error: {result.error} (results up to the failure are in {out})", file=sys.stderr)
         return 130 if result.stop_reason == "interrupted" else 1
@@ -238,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--step", type=float, help="override experiment.step (s)")
     r.add_argument("--algorithm", help="override experiment.algorithm")
     r.add_argument("--set", action="append", metavar="UNIT.PARAM=VALUE", help="override a parameter")
+    r.add_argument("--real-time", nargs="?", type=float, const=1.0, metavar="FACTOR",
+                   help="pace the steps to the wall clock (FACTOR simulated s per wall s, default 1) and record "
+                        "deadline statistics in results.meta.json")
     r.add_argument("--fmu-dir", help="take the FMUs from this folder (same file names)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="no PNG figures")

@@ -60,6 +60,7 @@ def run_metadata(result: RunResult, scenario) -> dict:
         "wall_time_s": result.wall_time,
         "step_loop": result.metadata.get("step_loop"),  # "native" (cosim.engine.steploop) or "python"
         "units": result.metadata.get("units"),
+        "real_time": result.metadata.get("real_time"),  # deadline statistics (cosim.engine.observers.real_time)
         "bonds": result.bond_summary,
     }
 

@@ -32,7 +32,8 @@ import numpy as np
 
 import cosim.engine.steploop as steploop
 from cosim.engine.algorithms import algorithm_class
-from cosim.engine.observers import BondLedger, BondMonitor, Progress, Recorder
+from cosim.engine.observers import BondLedger, BondMonitor, Progress, RealTimePacer, Recorder
+from cosim.engine.observers.real_time import steps_per_deadline
 from cosim.engine.wiring import Wiring
 from cosim.errors import InputError, UnitFailure
 from cosim.fmi.unit import check_all_outputs
@@ -234,8 +235,13 @@ class Execution:
         progress = Progress(None if variable else n_steps) if self.progress else None
         if progress is not None and progress.bar is None:  # no tqdm: no bar
             progress = None
+        # real time (experiment.real_time = F > 0): the pacer comes last, so a step's cost includes the observers
+        pacer = None
+        if exp.real_time:
+            every = 1 if variable else steps_per_deadline(exp.step)
+            pacer = RealTimePacer(exp.real_time, every, cap if variable else n_steps // every + 1)
         observers = [recorder] + ([ledger] if bonds.n else []) + ([progress] if progress is not None else []) \
-            + self._observers
+            + self._observers + ([pacer] if pacer is not None else [])
         alg.initialize()
         native = self._native_loop(alg.native_schedule(), recorder, ledger)
         self.step_loop = "native" if native is not None else "python"
@@ -248,7 +254,7 @@ class Execution:
             for o in observers:
                 o.simulation_initialized(exp.start)
             if native is not None:
-                self._run_native(native, state, n_steps, interrupt, recorder, ledger, progress)
+                self._run_native(native, state, n_steps, interrupt, recorder, ledger, progress, pacer)
             else:
                 self._run_python(state, n_steps, interrupt, observers)
         except UnitFailure as exc:
@@ -265,7 +271,8 @@ class Execution:
         times, data = recorder.result()
         return RunResult(times, columns + bond_cols, data, completed, stop_reason, error, state.k, alg.rejected,
                          alg.iterations, _time.perf_counter() - t_wall, bonds.summary(),
-                         {**self.system.describe(), "step_loop": self.step_loop})
+                         {**self.system.describe(), "step_loop": self.step_loop,
+                          **({"real_time": pacer.summary()} if pacer is not None else {})})
 
     def _run_python(self, state: _State, n_steps: int, interrupt: _Interrupt, observers: list) -> None:
         """The step loop: the algorithm takes the step, the guard checks it, the observers see it."""
@@ -317,17 +324,21 @@ class Execution:
                                    batch.y_idx if batch is not None else None)
 
     def _run_native(self, native, state: _State, n_steps: int, interrupt: _Interrupt, recorder: Recorder,
-                    ledger: BondLedger, progress: Progress | None) -> None:
+                    ledger: BondLedger, progress: Progress | None, pacer: RealTimePacer | None = None) -> None:
         """Blocks of steps in C: the schedule's calls, the NaN/Inf guard, the recorder's rows and
-        the bond ledger's capture, per block one ctypes call."""
+        the bond ledger's capture, per block one ctypes call.  In real time a block ends at every
+        deadline and the pacer waits after it."""
         exp = self.exp
         h, dec = exp.step, recorder.dec
         batch = ledger.batch
+        block = pacer.every if pacer is not None else BLOCK
         k = 0
         while k < n_steps:
             if interrupt.flag:
                 raise KeyboardInterrupt
             n = min(n_steps - k, BLOCK if batch is None else batch.size - batch.j)
+            if pacer is not None:
+                n = min(n, block - k % block)
             rec_t, rec_data = recorder.reserve(n // dec + 1)
             j0 = batch.j if batch is not None else 0
             done, fail, op, status, rows = native.run(
@@ -352,6 +363,8 @@ class Execution:
                     u.time = t + h
                 check_all_outputs(self.units.values())  # names the unit where it started
                 raise UnitFailure("master", t + h, "an output is not finite")
+            if pacer is not None and (k % block == 0 or k == n_steps):
+                pacer.block_complete(k, t)
 
 
 Master = Execution  # the historical name

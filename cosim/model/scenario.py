@@ -39,6 +39,7 @@ EXPERIMENT_KEYS = {
     "coupling_theta": float, "ecco_tolerance": float, "ecco_abs_tolerance": float, "ecco_min_step": float,
     "ecco_max_step": float,
     "ecco_safety": float, "progress": bool, "description": str, "initial_state": str,
+    "real_time": float,
 }
 UNIT_KEYS = {"fmu", "parameters", "parameter_set", "parameter_section", "ports", "description"}
 CONNECTION_KEYS = {"from", "to", "factor", "offset", "description"}
@@ -97,6 +98,7 @@ class Experiment:
     ecco_safety: float = 0.9
     progress: bool = True
     initial_state: str = "rest"  # "steady": units start in equilibrium at the commanded speed (steady_start.py)
+    real_time: float = 0.0  # real-time factor (simulated s per wall s); 0: as fast as possible (observers/real_time.py)
 
 
 @dataclass
@@ -297,6 +299,9 @@ def check_experiment(exp: Experiment, path: Path, text: str = "", origin: str = 
         raise err(f"experiment.coupling_theta must be in [0, 1], got {exp.coupling_theta}", "coupling_theta")
     if not isinstance(exp.progress, bool):
         raise err(f"experiment.progress must be true or false, got {exp.progress!r}", "progress")
+    if exp.real_time < 0:
+        raise err(f"experiment.real_time must be 0 (as fast as possible) or a positive real-time factor, "
+                  f"got {exp.real_time}", "real_time")
     if exp.initial_state not in INITIAL_STATES:
         raise err(f"experiment.initial_state {exp.initial_state!r} unknown; choose from "
                   f"{', '.join(INITIAL_STATES)}", "initial_state")

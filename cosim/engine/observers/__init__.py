@@ -12,6 +12,7 @@ from typing import Protocol
 
 from cosim.engine.observers.bond_monitor import BondBatch, BondLedger, BondMonitor, bond_energies
 from cosim.engine.observers.progress import Progress
+from cosim.engine.observers.real_time import RealTimePacer
 from cosim.engine.observers.recorder import Recorder
 
 
@@ -25,4 +26,5 @@ class Observer(Protocol):
     def simulation_finished(self) -> None: ...
 
 
-__all__ = ["BondBatch", "BondLedger", "BondMonitor", "Observer", "Progress", "Recorder", "bond_energies"]
+__all__ = ["BondBatch", "BondLedger", "BondMonitor", "Observer", "Progress", "RealTimePacer", "Recorder",
+           "bond_energies"]
