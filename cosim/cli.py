@@ -12,10 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 from pathlib import Path
 
-from cosim.errors import CosimError, InputError, UnitFailure
+from cosim.errors import CosimError, InputError, Terminated, UnitFailure
 from cosim.model.scenario import use_fmu_dir
 
 
@@ -61,10 +62,13 @@ def cmd_run(args) -> int:
         sc = load_ssp(path, overrides)
     else:
         sc = load_scenario(path, overrides)
-    if args.fmu_dir:
-        use_fmu_dir(sc, Path(args.fmu_dir))
-    done = run_to_folder(sc, args.output, analysis=not args.no_analysis, figures=not args.no_figures,
-                         progress=not args.no_progress and sc.experiment.progress)
+    try:  # an SSP's extraction folder goes on every exit path (cosim/model/workdir.py)
+        if args.fmu_dir:
+            use_fmu_dir(sc, Path(args.fmu_dir))
+        done = run_to_folder(sc, args.output, analysis=not args.no_analysis, figures=not args.no_figures,
+                             progress=not args.no_progress and sc.experiment.progress)
+    finally:
+        sc.close()
     result, report, out = done.result, done.report, done.folder
     print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall, "
           f"{(result.time[-1] - result.time[0]) / max(result.wall_time, 1e-9):.2f} x real time -> {out}")
@@ -85,7 +89,7 @@ def cmd_run(args) -> int:
               f"{rt['interval_budget_s'] * 1e6:.3g} us budget (load {rt['load']:.2f})")
     if not result.completed:
         print(f"error: {result.error} (results up to the failure are in {out})", file=sys.stderr)
-        return 130 if result.stop_reason == "interrupted" else 1
+        return {"interrupted": 130, "terminated": 143}.get(result.stop_reason, 1)
     return 0
 
 
@@ -196,8 +200,8 @@ def _export_scenario(args):
 def cmd_export_ssp(args) -> int:
     from cosim.interop.ssp_export import export_ssp
 
-    sc = _export_scenario(args)
-    out = export_ssp(sc, args.output, shim=not args.no_shim)
+    with _export_scenario(args) as sc:
+        out = export_ssp(sc, args.output, shim=not args.no_shim)
     print(f"{Path(args.scenario).name}: {len(sc.units)} components, {len(sc.connections)} connections -> {out}")
     return 0
 
@@ -205,8 +209,8 @@ def cmd_export_ssp(args) -> int:
 def cmd_export_fmu(args) -> int:
     from cosim.interop.composite import export_fmu
 
-    sc = _export_scenario(args)
-    out = export_fmu(sc, args.output, shim=not args.no_shim)
+    with _export_scenario(args) as sc:
+        out = export_fmu(sc, args.output, shim=not args.no_shim)
     print(f"{Path(args.scenario).name}: {len(sc.units)} units assembled, fmpy validate ok -> {out}")
     return 0
 
@@ -315,7 +319,15 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:  # SIGTERM unwinds like Ctrl-C: finally blocks run (units freed, temporary folders removed)
+        signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:  # not in the main thread
+        pass
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -339,11 +351,12 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        print("error: interrupted", file=sys.stderr)
-        return 130
+        terminated = isinstance(exc, Terminated)
+        print("error: terminated (SIGTERM)" if terminated else "error: interrupted", file=sys.stderr)
+        return 143 if terminated else 130
     except OSError as exc:  # output folder not writable, disk full, ...
         if args.debug:
             raise

@@ -34,3 +34,9 @@ class UnitFailure(CosimError):
         self.variable = variable
         var = f" variable {variable!r}" if variable else ""
         super().__init__(f"unit {unit!r}{var} at t = {time:.6g} s: {message}")
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what ``timeout``, ``kill`` and batch schedulers send), handled like Ctrl-C: the run
+    stops between two steps, every unit is freed, what was recorded is kept and marked incomplete,
+    temporary folders are removed; the CLI exits with status 143 (128 + 15)."""

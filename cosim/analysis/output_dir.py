@@ -136,7 +136,7 @@ class OutputFolder:
             (self.path / MARKER).unlink(missing_ok=True)
             dest = self.target
         else:
-            (self.path / MARKER).write_text(f"the run stopped early: {reason or 'unknown reason'}\n")
+            (self.path / MARKER).write_text(f"{reason or 'the run stopped early (reason unknown)'}\n")
             keep = _complete_run(self.target) and not self.replace_complete
             dest = self.parent / f"{self.name}.incomplete" if keep else self.target
         self._replace(dest)

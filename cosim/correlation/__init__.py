@@ -26,6 +26,7 @@ from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingP
 from cosim.correlation.outputs import plot_correlation, write_markdown, write_scenario
 from cosim.correlation.report import build, errors
 from cosim.correlation.spectral import complex_lines, detection_threshold
+from cosim.model.scenario import on_step_grid
 
 
 def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path | None = None,
@@ -46,7 +47,9 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
         rep = build(cor)
     finally:
         cor.runner.close()
-    params = {**cor.runner.base, **cor.final.params, "experiment.stop": cor.op.drive_time + cor.op.duration}
+    step = float(cor.runner.base.get("experiment.step", cor.scenario.experiment.step))
+    stop = on_step_grid(0.0, cor.op.drive_time + cor.op.duration, step)
+    params = {**cor.runner.base, **cor.final.params, "experiment.stop": stop}
     write_scenario(copy.deepcopy(cor.scenario), params, out / "correlated_scenario.toml",
                    f"{cor.scenario_path.stem} correlated with {rec.path.name}")
     (out / "correlation_report.json").write_text(json.dumps(rep, indent=2, default=float))

@@ -23,7 +23,7 @@ from cosim.correlation.operating import OperatingPoint
 from cosim.doe.executors import Executor, TaskFailure, make_executor, run_all
 from cosim.doe.worker_env import WorkerEnv
 from cosim.errors import InputError
-from cosim.model.scenario import load_scenario, use_fmu_dir
+from cosim.model.scenario import apply_overrides, load_scenario, on_step_grid, use_fmu_dir
 
 
 def run_job(job: dict, env: WorkerEnv | None = None) -> dict:
@@ -32,7 +32,11 @@ def run_job(job: dict, env: WorkerEnv | None = None) -> dict:
     ``env``: the worker's environment (its FMU extraction cache); None in the calling process."""
     from cosim.pipeline import simulate
 
-    sc = load_scenario(job["scenario"], job["overrides"])
+    over = dict(job["overrides"])
+    stop = over.pop("experiment.stop", None)  # the record's end: put on the step grid (the steps the engine runs)
+    sc = load_scenario(job["scenario"], over)
+    if stop is not None:
+        apply_overrides(sc, {"experiment.stop": on_step_grid(sc.experiment.start, stop, sc.experiment.step)})
     if job.get("fmu_dir"):
         use_fmu_dir(sc, Path(job["fmu_dir"]))
     res = simulate(sc, record=job["record"], decimation=1, progress=False,

@@ -217,7 +217,7 @@ def execute_run(task: dict, env: WorkerEnv | None = None) -> dict:
         res = simulate(sc, progress=False, extract=env.extract if env is not None else None)
         report["result"] = {"completed": res.completed, "stop_reason": res.stop_reason, "steps": res.steps,
                             "error": res.error}
-        if res.stop_reason == "interrupted":
+        if res.stop_reason in ("interrupted", "terminated"):
             out["status"] = "interrupted"
             out["error"] = res.error
         elif not res.completed:

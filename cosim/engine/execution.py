@@ -35,7 +35,7 @@ from cosim.engine.algorithms import algorithm_class
 from cosim.engine.observers import BondLedger, BondMonitor, Progress, RealTimePacer, Recorder
 from cosim.engine.observers.real_time import steps_per_deadline
 from cosim.engine.wiring import Wiring
-from cosim.errors import InputError, UnitFailure
+from cosim.errors import InputError, Terminated, UnitFailure
 from cosim.fmi.unit import check_all_outputs
 from cosim.model.system import System
 
@@ -67,25 +67,35 @@ class RunResult:
 
 
 class _Interrupt:
-    """Ctrl-C sets a flag that the loop reads between steps, so a unit is never interrupted in
-    the middle of an FMI call (and every unit can be freed)."""
+    """Ctrl-C (SIGINT) and SIGTERM set a flag that the loop reads between steps, so a unit is never
+    interrupted in the middle of an FMI call (and every unit can be freed)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.flag = False
-        self._previous = None
+        self.signum = signal.SIGINT
+        self._previous: dict = {}
 
     def _handler(self, signum, frame) -> None:
         self.flag = True
+        self.signum = signum
+
+    def exception(self) -> KeyboardInterrupt:
+        """What the loop raises when the flag is set."""
+        return Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
 
     def install(self) -> None:
-        try:
-            self._previous = signal.signal(signal.SIGINT, self._handler)
-        except ValueError:  # not in the main thread
-            self._previous = None
+        for s in self.SIGNALS:
+            try:
+                self._previous[s] = signal.signal(s, self._handler)
+            except ValueError:  # not in the main thread
+                pass
 
     def restore(self) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, previous in self._previous.items():
+            signal.signal(s, previous)
+        self._previous.clear()
 
 
 class _State:
@@ -259,6 +269,9 @@ class Execution:
                 self._run_python(state, n_steps, interrupt, observers)
         except UnitFailure as exc:
             completed, stop_reason, error = False, "unit failure", str(exc)
+        except Terminated:
+            completed, stop_reason = False, "terminated"
+            error = f"terminated (SIGTERM) at t = {state.t:.6g} s"
         except KeyboardInterrupt:
             completed, stop_reason = False, "interrupted"
             error = f"interrupted by the user at t = {state.t:.6g} s"
@@ -285,7 +298,7 @@ class Execution:
         k, t = 0, t0
         while (t < end) if variable else (k < n_steps):
             if interrupt.flag:
-                raise KeyboardInterrupt
+                raise interrupt.exception()
             h = alg.do_step(t, alg.step_size(t, stop) if variable else h, k)
             if not isfinite(Y.sum()):  # NaN/Inf guard: a step with non-finite outputs does not count
                 check_all_outputs(units)  # names the unit where it started
@@ -335,7 +348,7 @@ class Execution:
         k = 0
         while k < n_steps:
             if interrupt.flag:
-                raise KeyboardInterrupt
+                raise interrupt.exception()
             n = min(n_steps - k, BLOCK if batch is None else batch.size - batch.j)
             if pacer is not None:
                 n = min(n, block - k % block)

@@ -31,7 +31,8 @@ from cosim.errors import InputError
 MAX_ENTRY_BYTES = 512 * 1024 * 1024
 MAX_TOTAL_BYTES = 2 * 1024 * 1024 * 1024
 MAX_ENTRIES = 20000
-MAX_RATIO = 200.0  # uncompressed / compressed, per entry above 1 MiB
+MAX_RATIO = 200.0  # uncompressed / compressed, per entry above 1 MiB and for the whole archive above 16 MiB
+RATIO_FLOOR_BYTES = 16 * 1024 * 1024  # below this an archive may expand as it likes (a few sparse tables)
 MAX_XML_BYTES = 64 * 1024 * 1024
 MAX_NAME_CHARS = 1024
 COMPRESSIONS = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflate", zipfile.ZIP_BZIP2: "bzip2",
@@ -56,7 +57,7 @@ def check_archive(fmu: Path) -> list[zipfile.ZipInfo]:
         raise InputError(f"not an FMU (zip) archive: {exc}", file=name) from None
     if len(infos) > MAX_ENTRIES:
         raise InputError(f"archive has {len(infos)} entries (limit {MAX_ENTRIES})", file=name)
-    total = 0
+    total = packed = 0
     names: set[str] = set()
     for info in infos:
         entry = info.filename
@@ -88,9 +89,11 @@ def check_archive(fmu: Path) -> list[zipfile.ZipInfo]:
         if key in names and not info.is_dir():
             raise InputError(f"archive entry {entry!r} appears twice", file=name)
         total += info.file_size
+        packed += info.compress_size
         names.add(key)
     if total > MAX_TOTAL_BYTES:
         raise InputError(f"archive expands to {total} bytes (limit {MAX_TOTAL_BYTES})", file=name)
+    check_expansion(total, packed, name)
     if "modelDescription.xml" not in names:
         raise InputError("archive has no modelDescription.xml", file=name)
     return infos
@@ -145,6 +148,15 @@ def binary_path(fmi_version: str, model_identifier: str) -> str:
     if fmi_version.startswith("3"):
         return f"binaries/{fmpy.platform_tuple}/{model_identifier}{fmpy.sharedLibraryExtension}"
     return f"binaries/{fmpy.platform}/{model_identifier}{fmpy.sharedLibraryExtension}"
+
+
+def check_expansion(total: int, packed: int, name: str) -> None:
+    """Refuse an archive whose entries together expand more than :data:`MAX_RATIO` times beyond
+    :data:`RATIO_FLOOR_BYTES`: many small entries each under the per-entry check (2,000 entries of
+    1 MiB of zeros, 2 GB from 2 MB) are a zip bomb as much as one large entry."""
+    if total > RATIO_FLOOR_BYTES and total > MAX_RATIO * max(packed, 1):
+        raise InputError(f"archive expands {total / max(packed, 1):.0f} times ({packed} bytes to {total}; limit "
+                         f"{MAX_RATIO:.0f} beyond {RATIO_FLOOR_BYTES >> 20} MiB): zip bomb?", file=name)
 
 
 def check_binary(fmu: Path, fmi_version: str, model_identifier: str,

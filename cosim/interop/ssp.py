@@ -29,7 +29,6 @@ connections to the system's own connectors, non-FMU components) is a clear
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
 import json
 import math
@@ -42,8 +41,17 @@ from pathlib import Path, PurePosixPath
 from lxml import etree
 
 from cosim.errors import InputError
+from cosim.fmi.archive import check_expansion
 from cosim.model.ports import attach_bonds, classify, parse_port_maps, unit_ports
-from cosim.model.scenario import ALGORITHMS, EXTRAPOLATIONS, Connection, Experiment, Scenario, UnitSpec, apply_overrides
+from cosim.model.scenario import (
+    Connection,
+    Experiment,
+    Scenario,
+    UnitSpec,
+    apply_overrides,
+    check_experiment,
+)
+from cosim.model.workdir import TemporaryFolders
 
 SSD_NS = "http://ssp-standard.org/SSP1/SystemStructureDescription"
 SSC_NS = "http://ssp-standard.org/SSP1/SystemStructureCommon"
@@ -70,14 +78,6 @@ def qname(ns: str, tag: str) -> str:
 
 
 # --- import ---------------------------------------------------------------------------------
-_extract_dirs: list[Path] = []
-
-
-@atexit.register
-def _cleanup() -> None:  # pragma: no cover - process exit
-    for d in _extract_dirs:
-        shutil.rmtree(d, ignore_errors=True)
-
 
 def _check_ssp(path: Path) -> list[zipfile.ZipInfo]:
     if not path.is_file():
@@ -89,7 +89,7 @@ def _check_ssp(path: Path) -> list[zipfile.ZipInfo]:
         raise InputError(f"not an SSP (zip) archive: {exc}", file=str(path)) from None
     if len(infos) > _SSP_MAX_ENTRIES:
         raise InputError(f"archive has {len(infos)} entries (limit {_SSP_MAX_ENTRIES})", file=str(path))
-    total = 0
+    total = packed = 0
     names = set()
     for info in infos:
         p = PurePosixPath(info.filename.replace("\\", "/"))
@@ -100,18 +100,20 @@ def _check_ssp(path: Path) -> list[zipfile.ZipInfo]:
         if stat.S_ISLNK(info.external_attr >> 16):
             raise InputError(f"archive entry {info.filename!r} is a symbolic link", file=str(path))
         total += info.file_size
+        packed += info.compress_size
         names.add(str(p))
     if total > _SSP_MAX_BYTES:
         raise InputError(f"archive expands to {total} bytes (limit {_SSP_MAX_BYTES})", file=str(path))
+    check_expansion(total, packed, str(path))
     if "SystemStructure.ssd" not in names:
         raise InputError("archive has no SystemStructure.ssd", file=str(path))
     return infos
 
 
-def _extract(path: Path, infos: list[zipfile.ZipInfo], target: Path | None) -> Path:
+def _extract(path: Path, infos: list[zipfile.ZipInfo], target: Path | None, owned: TemporaryFolders) -> Path:
     if target is None:
         target = Path(tempfile.mkdtemp(prefix="cosim_ssp_"))
-        _extract_dirs.append(target)
+        owned.add(target)
     target.mkdir(parents=True, exist_ok=True)
     root = target.resolve()
     with zipfile.ZipFile(path) as zf:
@@ -156,10 +158,25 @@ def _convert(value, vtype: str, where: str, file: str):
 
 def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
              extract_dir: str | Path | None = None) -> Scenario:
-    """Read an SSP 1.0 archive into a :class:`Scenario` (FMUs extracted to a private folder)."""
+    """Read an SSP 1.0 archive into a :class:`Scenario`.
+
+    Without ``extract_dir`` the FMUs are extracted to a private temporary folder that the scenario
+    owns (``Scenario.temporary``): ``with load_ssp(p) as sc:`` or ``sc.close()`` removes it, and an
+    archive refused after extraction leaves nothing behind (cosim/model/workdir.py)."""
+    owned = TemporaryFolders()
+    try:
+        sc = _read_ssp(Path(path).resolve(), overrides, extract_dir, owned)
+    except BaseException:
+        owned.cleanup()
+        raise
+    sc.temporary = owned
+    return sc
+
+
+def _read_ssp(path: Path, overrides: dict[str, object] | None, extract_dir: str | Path | None,
+              owned: TemporaryFolders) -> Scenario:
     from fmpy.ssp.ssd import Component, SignalDictionaryReference, System, read_ssd
 
-    path = Path(path).resolve()
     file = str(path)
     infos = _check_ssp(path)
     try:
@@ -187,7 +204,7 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
     if not components:
         raise InputError(f"system {system.name!r} has no component", file=file)
 
-    root = _extract(path, infos, Path(extract_dir) if extract_dir else None)
+    root = _extract(path, infos, Path(extract_dir) if extract_dir else None, owned)
     names_in_zip = {PurePosixPath(i.filename).as_posix() for i in infos}
 
     units: dict[str, UnitSpec] = {}
@@ -291,10 +308,12 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
     master = None
     step_given = False
     if de is not None:
-        if de.get("startTime") is not None:
-            exp.start = float(de.get("startTime"))
-        if de.get("stopTime") is not None:
-            exp.stop = float(de.get("stopTime"))
+        for attr, key in (("startTime", "start"), ("stopTime", "stop")):
+            if de.get(attr) is not None:
+                try:
+                    setattr(exp, key, float(de.get(attr)))
+                except ValueError:
+                    raise InputError(f"DefaultExperiment: {attr}={de.get(attr)!r} is not a number", file=file) from None
         for a in de.findall("ssd:Annotations/ssc:Annotation", NS):
             if a.get("type") == ANNOTATION_TYPE:
                 master = a.find("sada:Master", NS)
@@ -383,17 +402,10 @@ def _default_step(units: dict[str, UnitSpec]) -> float:
 
 
 def _check_experiment(exp: Experiment, units, record, decimation: int, file: str) -> None:
+    """The same checks as a TOML scenario's experiment (step count, step grid, every value's range),
+    then what only an SSP can get wrong (component names)."""
     where = f"annotation {ANNOTATION_TYPE}"
-    if exp.algorithm not in ALGORITHMS:
-        raise InputError(f"{where}: algorithm {exp.algorithm!r} unknown; choose from {', '.join(ALGORITHMS)}",
-                         file=file)
-    if exp.extrapolation not in EXTRAPOLATIONS:
-        raise InputError(f"{where}: extrapolation {exp.extrapolation!r} unknown", file=file)
-    if not exp.step > 0:
-        raise InputError(f"{where}: step must be positive, got {exp.step}", file=file)
-    if not exp.stop > exp.start:
-        raise InputError(f"DefaultExperiment: stopTime ({exp.stop}) must be after startTime ({exp.start})",
-                         file=file)
+    check_experiment(exp, Path(file), origin=f"SSP DefaultExperiment and {where}")
     for n in list(exp.order or []) + list(exp.rates):
         if n not in units:
             raise InputError(f"{where}: names unknown component {n!r}", file=file)

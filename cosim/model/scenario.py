@@ -29,6 +29,7 @@ from pathlib import Path
 from cosim.errors import InputError
 from cosim.model.ports import Direction, Kind, Port, classify, expand_bond, parse_bond, parse_port_maps, unit_ports
 from cosim.model.steady_start import INITIAL_STATES, apply_initial_state, derived_settle_time
+from cosim.model.workdir import TemporaryFolders
 
 ALGORITHMS = ("jacobi", "gauss-seidel", "iterative", "ecco")
 EXTRAPOLATIONS = ("zoh", "linear")
@@ -114,12 +115,24 @@ class Scenario:
     text: str
     ports: dict[str, dict[str, Port]] = field(default_factory=dict)  # unit -> port name -> Port
     derived: set[tuple[str, str]] = field(default_factory=set)  # (unit, parameter) set by the steady start
+    temporary: TemporaryFolders | None = None  # folders it owns (an SSP's extraction): removed by close()
 
     def line_of(self, *keys: str) -> int | None:
         return find_line(self.text, *keys)
 
     def copy(self) -> Scenario:
-        return copy.deepcopy(self)
+        return copy.deepcopy(self)  # a copy shares (keeps alive) the temporary folders
+
+    def close(self) -> None:
+        """Remove the temporary folders the scenario owns (idempotent; nothing for a TOML scenario)."""
+        if self.temporary is not None:
+            self.temporary.cleanup()
+
+    def __enter__(self) -> Scenario:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def find_line(text: str, *keys: str) -> int | None:
@@ -251,6 +264,16 @@ def _path(base: Path, value, where: str, path: Path, line: int | None) -> Path:
         raise InputError(f"{where}: bad path {value!r}: {exc}", file=str(path), line=line) from None
 
 
+STEP_GRID_TOLERANCE = 1.0e-6  # steps: (stop - start) / step may differ from a whole number by rounding only
+
+
+def on_step_grid(start: float, stop: float, step: float) -> float:
+    """The stop time (s) a run from ``start`` with steps of ``step`` really reaches for ``stop``: the
+    nearest whole number of steps (what the engine runs).  For callers that derive a stop time from a
+    record's length (correlation, test bench), so that :func:`check_experiment` accepts it."""
+    return start + round((stop - start) / step) * step
+
+
 def check_experiment(exp: Experiment, path: Path, text: str = "", origin: str = "") -> None:
     """Values of the experiment, after the file and again after overrides (``origin`` says which)."""
     src = f" ({origin})" if origin else ""
@@ -279,6 +302,11 @@ def check_experiment(exp: Experiment, path: Path, text: str = "", origin: str = 
     if round(n_steps) < 1:
         raise err(f"experiment: stop - start ({exp.stop - exp.start:g} s) is shorter than one step "
                   f"({exp.step:g} s)", "step")
+    if abs(n_steps - round(n_steps)) > STEP_GRID_TOLERANCE:
+        lo = exp.start + math.floor(n_steps) * exp.step
+        raise err(f"experiment: stop - start ({exp.stop - exp.start:.12g} s) is not a whole number of steps of "
+                  f"{exp.step:g} s ({n_steps:.6f}); a run ends on a step: use stop = {lo:.12g} or "
+                  f"{lo + exp.step:.12g} s", "stop")
     if not n_steps <= MAX_STEPS:
         raise err(f"experiment: {n_steps:.3g} steps from start to stop (limit {MAX_STEPS:.0e}); check step and stop",
                   "step")

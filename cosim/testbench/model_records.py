@@ -73,10 +73,12 @@ def make_record(stem: str | Path, point: TestPoint | None = None, hidden: dict |
     if facility.mount_frequency > 0:
         over[f"{roles['loads']}.mount_frequency"] = facility.mount_frequency
         over[f"{roles['loads']}.mount_damping"] = facility.mount_damping
-    over["experiment.stop"] = point.drive_time + point.duration + 0.05
-    from cosim.model.scenario import apply_overrides
+    from cosim.model.scenario import apply_overrides, on_step_grid
 
     apply_overrides(sc, over)
+    exp = sc.experiment
+    stop = on_step_grid(exp.start, point.drive_time + point.duration + 0.05, exp.step)
+    apply_overrides(sc, {"experiment.stop": stop})
     col = f"{roles['loads']}.Tz"
     res = run_scenario(sc, record=[col], progress=False)
     if not res.completed:
