@@ -36,6 +36,20 @@ class UnitFailure(CosimError):
         super().__init__(f"unit {unit!r}{var} at t = {time:.6g} s: {message}")
 
 
+class UnitRefused(UnitFailure, InputError):
+    """A unit that failed while it was set up and initialised (before the first step): it refused
+    its parameters or start values, which are the user's input.  The CLI prints the unit's own
+    words and exits with status 2 (an :class:`InputError`); it is still a :class:`UnitFailure`."""
+
+    def __init__(self, failure: UnitFailure, file: str | None = None):
+        UnitFailure.__init__(self, failure.unit, failure.time, str(failure).split(": ", 1)[-1], failure.variable)
+        self.file = file
+        self.line = None
+        prefix = f"{file}: " if file else ""
+        self.args = (f"{prefix}{failure} (the unit refused its parameters or start values; check the values "
+                     f"set for unit {failure.unit!r})",)
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM (what ``timeout``, ``kill`` and batch schedulers send), handled like Ctrl-C: the run
     stops between two steps, every unit is freed, what was recorded is kept and marked incomplete,

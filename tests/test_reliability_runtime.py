@@ -175,7 +175,8 @@ def test_exit_initialisation_failure_from_the_cli(tmp_path, build_fmu, failing):
     sc = scenario(tmp_path, build_fmu("SlipRing"), failing, 4)
     p = subprocess.run([sys.executable, "-m", "cosim", "run", str(sc), "-o", str(tmp_path / "out"),
                         "--no-progress"], capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert p.returncode == 1, (p.returncode, p.stderr)
+    # a unit that fails while it is initialised refuses its input: status 2 (cosim.errors.UnitRefused)
+    assert p.returncode == 2, (p.returncode, p.stderr)
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "unit 'bad'" in lines[0] and "exit init failure" in lines[0]
 

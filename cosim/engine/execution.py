@@ -35,7 +35,7 @@ from cosim.engine.algorithms import algorithm_class
 from cosim.engine.observers import BondLedger, BondMonitor, Progress, RealTimePacer, Recorder
 from cosim.engine.observers.real_time import steps_per_deadline
 from cosim.engine.wiring import Wiring
-from cosim.errors import InputError, Terminated, UnitFailure
+from cosim.errors import InputError, Terminated, UnitFailure, UnitRefused
 from cosim.fmi.unit import check_all_outputs
 from cosim.model.system import System
 
@@ -174,6 +174,9 @@ class Execution:
             for u in self.units.values():
                 u.exit_initialization()
             self.wiring.exchange_initial(t0)
+        except UnitFailure as exc:  # before the first step: the unit refused what it was given
+            self.free()
+            raise UnitRefused(exc, str(sc.path)) from None
         except BaseException:
             self.free()
             raise

@@ -458,13 +458,18 @@ class Unit:
         return UnitFailure(self.name, t, f"{what} returned {kind}" + (f": {detail}" if detail else ""), variable)
 
     def fmu_message(self) -> str:
-        """The FMU's last log message of warning level or worse, on one line ('' if none)."""
-        if not self.messages:
+        """The FMU's last log message of warning level or worse, on one line ('' if none).
+
+        Of the messages at the worst level, the last one that says something; pythonfmu follows a
+        model's own error message ("Sade: mode 'bogus' is not valid; ...") with a fatal
+        "Fatal py exception encountered: ... unknown error", which says nothing: then the model's
+        own words of the level below are given."""
+        said = [(s, " ".join(_PY_PREFIX.sub("", t.strip()).split())) for s, t in self.messages]
+        said = [(s, t) for s, t in said if t and t.lower() != "unknown error"]
+        if not said:
             return ""
-        worst = max(s for s, _ in self.messages)
-        text = next(t for s, t in reversed(self.messages) if s == worst)
-        text = _PY_PREFIX.sub("", text.strip())
-        text = " ".join(text.split())
+        worst = max(s for s, _ in said)
+        text = next(t for s, t in reversed(said) if s == worst)
         return text[:300] + ("..." if len(text) > 300 else "")
 
     def terminate(self) -> None:
