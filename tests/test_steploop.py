@@ -8,6 +8,9 @@ the master falls back to the Python loop and says so."""
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import numpy as np
 import pytest
 from conftest import load_with_fmus
@@ -92,3 +95,28 @@ def test_a_compile_failure_is_reported_not_raised(monkeypatch, tmp_path):
     monkeypatch.setattr(steploop, "SOURCE", bad)
     path, why = steploop.compile_library()
     assert path is None and "failed" in why and "steploop.c" in why
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None and shutil.which("cc") is None, reason="no C compiler")
+def test_cached_library_is_verified_before_it_is_loaded(tmp_path, monkeypatch):
+    """Loading the cached library runs its code: a tampered, foreign-writable or linked file is
+    built again instead of being loaded (cosim.engine.steploop.untrusted)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    lib, why = steploop.compile_library()
+    assert lib is not None and why == "" and steploop.untrusted(lib) == ""
+    good = lib.read_bytes()
+    lib.write_bytes(good + b"\0")  # tampered (or truncated) after it was built
+    assert "does not match the SHA-256" in steploop.untrusted(lib)
+    again, _ = steploop.compile_library()
+    assert again == lib and steploop.untrusted(lib) == ""
+    os.chmod(lib, 0o666)
+    assert "writable by group or others" in steploop.untrusted(lib)
+    steploop.compile_library()
+    assert steploop.untrusted(lib) == "" and not lib.stat().st_mode & 0o022
+    other = tmp_path / "elsewhere.so"
+    other.write_bytes(lib.read_bytes())
+    lib.unlink()
+    lib.symlink_to(other)
+    assert "symbolic link" in steploop.untrusted(lib)
+    steploop.compile_library()
+    assert not lib.is_symlink() and steploop.untrusted(lib) == ""

@@ -50,6 +50,41 @@ def cache_dir() -> Path:
     return Path(base) / "sada-cosim"
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _digest_path(lib: Path) -> Path:
+    return lib.with_name(lib.name + ".sha256")
+
+
+def untrusted(lib: Path) -> str:
+    """Why the cached library must not be loaded ('' if it may): loading it runs its code.
+
+    It must be a regular file (no symlink) owned by this user in a folder owned by this user,
+    neither writable by group or others, and its SHA-256 must be the one written beside it when it
+    was built here (a truncated or replaced file fails).  This guards against another user of a
+    shared or world-writable cache and against corruption; code running as this user could as well
+    edit the package itself (docs/reliability.md)."""
+    import stat
+
+    try:
+        for p, what in ((lib.parent, "cache folder"), (lib, "library")):
+            st = os.lstat(p)
+            if stat.S_ISLNK(st.st_mode):
+                return f"the {what} {p} is a symbolic link"
+            if st.st_uid != os.getuid():
+                return f"the {what} {p} belongs to another user (uid {st.st_uid})"
+            if st.st_mode & 0o022:
+                return f"the {what} {p} is writable by group or others (mode {stat.S_IMODE(st.st_mode):o})"
+        expected = _digest_path(lib).read_text().strip()
+    except OSError as exc:
+        return f"cannot check {lib}: {exc.strerror or exc}"
+    if _sha256(lib) != expected:
+        return f"{lib} does not match the SHA-256 recorded when it was built"
+    return ""
+
+
 def compile_library() -> tuple[Path | None, str]:
     """Path of the compiled library (built if needed) and '' , or None and the reason."""
     try:
@@ -58,8 +93,14 @@ def compile_library() -> tuple[Path | None, str]:
         return None, f"cannot read {SOURCE}: {exc}"
     tag = hashlib.sha256(src).hexdigest()[:16]
     lib = cache_dir() / f"steploop-{tag}.so"
-    if lib.is_file():
-        return lib, ""
+    if lib.is_file() or lib.is_symlink():
+        why = untrusted(lib)
+        if not why:
+            return lib, ""
+        try:  # not loaded: built again in its place (a file of another user cannot be replaced: Python loop)
+            lib.unlink()
+        except OSError:
+            return None, f"not loaded: {why}"
     gcc = shutil.which("gcc") or shutil.which("cc")
     if gcc is None:
         return None, "no C compiler (gcc or cc) on PATH"
@@ -73,6 +114,11 @@ def compile_library() -> tuple[Path | None, str]:
         if proc.returncode != 0:
             os.unlink(tmp)
             return None, f"{' '.join(cmd)} failed: {' '.join(proc.stderr.split())[:300]}"
+        os.chmod(tmp, 0o644)
+        digest = tempfile.NamedTemporaryFile("w", dir=lib.parent, delete=False, suffix=".sha256")
+        with digest:
+            digest.write(_sha256(Path(tmp)) + "\n")
+        os.replace(digest.name, _digest_path(lib))
         os.replace(tmp, lib)
     except OSError as exc:
         return None, f"cannot build the native step loop in {lib.parent}: {exc}"

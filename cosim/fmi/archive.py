@@ -17,6 +17,7 @@ a failed extraction removes it itself.  Every problem is an :class:`InputError` 
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -148,6 +149,15 @@ def binary_path(fmi_version: str, model_identifier: str) -> str:
     if fmi_version.startswith("3"):
         return f"binaries/{fmpy.platform_tuple}/{model_identifier}{fmpy.sharedLibraryExtension}"
     return f"binaries/{fmpy.platform}/{model_identifier}{fmpy.sharedLibraryExtension}"
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 (hex) of a file's bytes, read in blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def check_expansion(total: int, packed: int, name: str) -> None:

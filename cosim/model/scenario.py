@@ -42,7 +42,7 @@ EXPERIMENT_KEYS = {
     "ecco_safety": float, "progress": bool, "description": str, "initial_state": str,
     "real_time": float,
 }
-UNIT_KEYS = {"fmu", "parameters", "parameter_set", "parameter_section", "ports", "description"}
+UNIT_KEYS = {"fmu", "sha256", "parameters", "parameter_set", "parameter_section", "ports", "description"}
 CONNECTION_KEYS = {"from", "to", "factor", "offset", "description"}
 RECORD_KEYS = {"variables", "decimation"}
 ANALYSIS_KEYS = {"bands", "requirement", "settle_time", "channels", "window", "description"}
@@ -56,6 +56,7 @@ class UnitSpec:
     fmu: Path
     parameters: dict = field(default_factory=dict)
     line: int | None = None
+    sha256: str | None = None  # the FMU file's pinned SHA-256 (hex): a run refuses any other file
 
 
 @dataclass
@@ -446,7 +447,11 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
         for k, v in p.items():
             _check_value(v, f"units.{name}.parameters.{k}", path, find_line(text, "units", name, "parameters", k))
         params.update(p)
-        units[name] = UnitSpec(name, fmu, params, line)
+        pin = u.get("sha256")
+        if pin is not None and not (isinstance(pin, str) and re.fullmatch(r"[0-9a-fA-F]{64}", pin)):
+            raise InputError(f"units.{name}.sha256 must be the 64 hex digits of a SHA-256, got {pin!r}",
+                             file=str(path), line=find_line(text, "units", name, "sha256") or line)
+        units[name] = UnitSpec(name, fmu, params, line, pin.lower() if pin else None)
         declared = parse_port_maps(name, u["ports"], path, lambda *k: find_line(text, *k)) if "ports" in u else {}
         ports[name] = unit_ports(name, declared)
 

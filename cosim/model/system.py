@@ -18,6 +18,7 @@ import difflib
 from pathlib import Path
 
 from cosim.errors import InputError
+from cosim.fmi.archive import file_sha256
 from cosim.fmi.unit import Unit
 from cosim.model.ports import (
     CONVENTION,
@@ -48,6 +49,10 @@ class System:
                 raise InputError(f"units.{name}: FMU {spec.fmu} not found"
                                  + (" (run `python build_fmus.py` first)" if "build" in spec.fmu.parts else ""),
                                  file=self.file, line=scenario.line_of("units", name, "fmu"))
+            if spec.sha256 and (digest := file_sha256(spec.fmu)) != spec.sha256:
+                raise InputError(f"units.{name}: FMU {spec.fmu} has SHA-256 {digest}, not the pinned {spec.sha256}: "
+                                 "refused (an FMU runs code; pin the new file's hash if it is meant)",
+                                 file=self.file, line=scenario.line_of("units", name, "sha256"))
             try:
                 self.units[name] = Unit(name, spec.fmu)
             except InputError as exc:
