@@ -12,13 +12,13 @@ output folder, locked, renamed into place when complete (never a folder that mix
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from cosim.analysis import json_out
 from cosim.errors import InputError
 
 MIN_SAMPLES = 16  # fewer samples cannot give a spectrum (cosim.analysis.spectra.analyze)
@@ -170,6 +170,6 @@ def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bo
                                     figures=figures, title=scenario.path.stem, name="report.json",
                                     extra={"run": meta}, not_evaluated=stopped_early(result, scenario.experiment.stop))
         else:
-            (staged.path / "report.json").write_text(json.dumps(report, indent=2))
+            (staged.path / "report.json").write_text(json_out.dumps(report, indent=2))
         staged.commit(result.completed, stopped_early(result, scenario.experiment.stop))
     return FolderRun(result, meta, report, staged.final)

@@ -114,3 +114,43 @@ def test_a_step_that_does_not_divide_the_run_is_refused(all_fmus, capsys, tmp_pa
     toml = ROOT / "scenarios" / "breadboard.toml"
     assert main(["run", str(toml), "-o", str(tmp_path / "o"), "--stop", "0.10005", "--fmu-dir", str(all_fmus)]) == 2
     assert "not a whole number of steps" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("where", ["scenario", "parameter_set", "requirement", "fifo"])
+def test_unbounded_inputs_are_refused_without_reading_them(tmp_path, where):
+    """/dev/zero reports 0 bytes and reads without end; a FIFO blocks an open() until a writer comes."""
+    import os
+
+    from cosim.analysis.requirements import load_requirement
+    from cosim.model.scenario import load_scenario
+
+    fifo = tmp_path / "pipe.toml"
+    os.mkfifo(fifo)
+    target = str(fifo) if where == "fifo" else "/dev/zero"
+    with pytest.raises(InputError, match="not a regular file"):
+        if where in ("scenario", "fifo"):
+            load_scenario(Path(target))
+        elif where == "requirement":
+            load_requirement(target)
+        else:
+            sc = tmp_path / "s.toml"
+            sc.write_text(f'[units.a]\nfmu = "{ROOT}/build/fmus/Sade.fmu"\nparameter_set = "{target}"\n')
+            load_scenario(sc)
+
+
+def test_json_outputs_have_no_infinity_tokens(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    from cosim.analysis import json_out
+
+    text = json_out.dumps({"a": float("inf"), "b": [np.float64("nan"), 1.5], "c": np.int64(3), "d": (np.inf,)})
+    assert text == '{"a": null, "b": [null, 1.5], "c": 3, "d": [null]}'
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} token"))
+    # a record whose power overflows is refused with the value and its line, before any analysis
+    rec = tmp_path / "big.csv"
+    rec.write_text("time,Tz\n" + "".join(f"{k / 2000:.6f},{(1e300 if k == 7 else 1e-3):.6e}\n" for k in range(64)))
+    assert main(["analyze", str(rec), "-o", str(tmp_path / "a"), "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert "big.csv:9: Tz is 1e+300" in err and not (tmp_path / "a").exists()

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.errors import InputError
+from cosim.model.files import read_text_bounded
 
 LOAD_CHANNELS = ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")
 CHANNEL_UNITS = {"Fx": "N", "Fy": "N", "Fz": "N", "Tx": "N.m", "Ty": "N.m", "Tz": "N.m"}
@@ -50,13 +51,16 @@ class Record:
         return out
 
 
+MAX_ABS_VALUE = 1.0e100  # its square (1e200) summed over any record length still fits in a double (1.8e308)
+
+
 def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: float = 1e-3) -> Record:
     """Read a CSV record and its optional TOML sidecar; validate time and values.
 
     Errors (each an :class:`InputError` naming the file and, where there is one, the line):
     no file, not UTF-8 text, NUL bytes or malformed CSV, no header, first column not ``time``,
     empty or duplicate column names, a row with the wrong number of values, a value that is
-    not a number, NaN or Inf, fewer than two samples, time not increasing or not uniform,
+    not a number, NaN or Inf, a value beyond 1e100 in magnitude, fewer than two samples, time not increasing or not uniform,
     and the sidecar's problems (see :func:`read_sidecar`, channel units, sampling rate)."""
     path = Path(path)
     name = str(path)
@@ -115,6 +119,11 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
         raise InputError(f"record has {len(rows)} sample(s), at least two are needed (empty channels)", file=name,
                          line=lines[0] if rows else None)
     data = np.asarray(rows)
+    big = np.abs(data[:, 1:]) > MAX_ABS_VALUE
+    if big.any():
+        i, j = (int(k) for k in np.argwhere(big)[0])
+        raise InputError(f"{header[j + 1]} is {data[i, j + 1]:.6g}: beyond {MAX_ABS_VALUE:.0e} in magnitude its "
+                         "power overflows double precision (a unit or scale error?)", file=name, line=lines[i])
     t = data[:, 0]
     dt = np.diff(t)
     if np.any(dt <= 0):
@@ -206,7 +215,7 @@ def read_sidecar(csv_path: Path, required: bool = False) -> dict:
             raise InputError("sidecar TOML file not found (needed to know the test)", file=str(side))
         return {}
     try:
-        text = side.read_text(encoding="utf-8-sig")
+        text = read_text_bounded(side, "sidecar")
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         import re

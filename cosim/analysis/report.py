@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from cosim.analysis import json_out
 from cosim.analysis.records import LOAD_CHANNELS
 from cosim.analysis.requirements import load_requirement
 from cosim.analysis.ringing import ringing
@@ -84,5 +84,5 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
         print(f"warning: {r['message']}", file=sys.stderr)
     if extra:
         clean = {**extra, "analysis": clean}
-    (out_dir / name).write_text(json.dumps(clean, indent=2, default=_json_default))
+    (out_dir / name).write_text(json_out.dumps(clean, indent=2, default=_json_default))
     return clean

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.errors import InputError
+from cosim.model.files import read_text_bounded
 
 MASK_AXES = {"Tz": "Tz", "Tx": "Txy", "Ty": "Txy", "Fx": "F", "Fy": "F", "Fz": "F"}
 FLATTOP_HALF_LOBE_BINS = 5.0  # first null of scipy's 5-term flat-top window, in bins
@@ -51,9 +52,7 @@ def load_requirement(path: str | Path) -> Requirement:
     """Read a requirement mask TOML (format of ``scenarios/requirements/*.toml``)."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError("requirement file not found", file=str(path)) from None
+        data = tomllib.loads(read_text_bounded(path, "requirement file"))
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"TOML syntax error: {exc}", file=str(path)) from None
     bands = data.get("band")

@@ -4,11 +4,11 @@ algorithm, step, completion status, bond energy summary)."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from cosim.analysis import json_out
 from cosim.engine.master import RunResult
 
 
@@ -34,7 +34,7 @@ def write_mat(result: RunResult, path: Path, metadata: dict) -> Path:
     for i, c in enumerate(result.columns):
         d[_mat_name(c)] = result.data[:, i]
     d["columns"] = np.array(result.columns, dtype=object)
-    d["metadata"] = json.dumps(metadata)
+    d["metadata"] = json_out.dumps(metadata)
     savemat(path, d, long_field_names=True, do_compression=True)
     return path
 
@@ -71,5 +71,5 @@ def write_results(result: RunResult, scenario, out_dir: Path) -> dict:
     meta = run_metadata(result, scenario)
     write_csv(result, out_dir / "results.csv")
     write_mat(result, out_dir / "results.mat", meta)
-    (out_dir / "results.meta.json").write_text(json.dumps(meta, indent=2))
+    (out_dir / "results.meta.json").write_text(json_out.dumps(meta, indent=2))
     return meta

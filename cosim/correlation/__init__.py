@@ -16,9 +16,9 @@ One module per concern (docs/correlation.md, docs/architecture.md):
 from __future__ import annotations
 
 import copy
-import json
 from pathlib import Path
 
+from cosim.analysis import json_out
 from cosim.analysis.records import read_record
 from cosim.correlation.effects import BearingGeometry, DriveFrequencies
 from cosim.correlation.loop import Correlator, Settings
@@ -52,7 +52,7 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
     params = {**cor.runner.base, **cor.final.params, "experiment.stop": stop}
     write_scenario(copy.deepcopy(cor.scenario), params, out / "correlated_scenario.toml",
                    f"{cor.scenario_path.stem} correlated with {rec.path.name}")
-    (out / "correlation_report.json").write_text(json.dumps(rep, indent=2, default=float))
+    (out / "correlation_report.json").write_text(json_out.dumps(rep, indent=2, default=float))
     write_markdown(rep, out / "correlation_report.md")
     if figures:
         plot_correlation(cor, rep, out)

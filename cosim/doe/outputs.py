@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cosim.analysis import json_out
 from cosim.doe.plan import DoePlan
 
 
@@ -38,7 +39,7 @@ def json_default(o):
 def write_json(path: Path, data) -> None:
     """``data`` as indented JSON at ``path`` (atomic)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=json_default))
+    tmp.write_text(json_out.dumps(data, indent=2, default=json_default))
     os.replace(tmp, path)
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cosim.errors import InputError
+from cosim.model.files import read_text_bounded
 from cosim.model.scenario import Scenario, find_line
 
 DESIGNS = ("full_factorial", "latin_hypercube", "monte_carlo")
@@ -134,12 +135,7 @@ def load_doe(path: str | Path) -> DoeSpec:
         Naming the file and line of the first problem.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError("DoE file not found", file=str(path)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", file=str(path)) from None
+    text = read_text_bounded(path, "DoE file")
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -343,8 +339,8 @@ def datasheet_spreads(sc: Scenario) -> dict[str, float]:
         ps = u.get("parameter_set")
         if isinstance(ps, str):
             try:
-                text = (base / ps).read_text()
-            except OSError:
+                text = read_text_bounded(base / ps, "parameter set")
+            except InputError:  # the scenario's loader has refused or will refuse it with its reason
                 text = ""
             for k, v in _spread_comments(text, u.get("parameter_section")).items():
                 out[f"{name}.{k}"] = v

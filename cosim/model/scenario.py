@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cosim.errors import InputError
+from cosim.model.files import read_text_bounded
 from cosim.model.ports import Direction, Kind, Port, classify, expand_bond, parse_bond, parse_port_maps, unit_ports
 from cosim.model.steady_start import INITIAL_STATES, apply_initial_state, derived_settle_time
 from cosim.model.workdir import TemporaryFolders
@@ -174,17 +175,9 @@ def find_line(text: str, *keys: str) -> int | None:
 
 def _read_toml(path: Path) -> tuple[dict, str]:
     try:
-        if path.stat().st_size > MAX_FILE_BYTES:
-            raise InputError(f"file is larger than {MAX_FILE_BYTES} bytes", file=str(path))
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("file not found", file=str(path)) from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"not a UTF-8 text file: {exc.reason} at byte {exc.start}", file=str(path)) from None
-    except (OSError, ValueError) as exc:
+        text = read_text_bounded(path, "file", MAX_FILE_BYTES)  # counted as read: /dev/zero is refused
+    except ValueError as exc:  # a path with a NUL byte
         raise InputError(f"cannot read: {' '.join(str(exc).split())}", file=str(path)) from None
-    if text.startswith("\ufeff"):
-        text = text[1:]
     try:
         return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as exc:
