@@ -130,6 +130,7 @@ def _post_process(xml_bytes: bytes, meta: dict, class_name: str, content_hash: s
     root = ET.fromstring(xml_bytes)
     units: dict[str, str] = meta["units"]
     deps: dict[str, tuple] = meta["dependencies"]
+    limits: dict[str, tuple] = meta.get("limits", {})
     root.set("guid", "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, f"sada:{class_name}:{content_hash}")) + "}")
     root.set("generationDateAndTime", FIXED_DATE)
     root.set("version", content_hash[:10])
@@ -156,6 +157,14 @@ def _post_process(xml_bytes: bytes, meta: dict, class_name: str, content_hash: s
                                  f"add it to SI_UNITS in build_fmus.py")
             real.set("unit", unit)
             used.add(unit)
+        bounds = limits.get(name)
+        if bounds is not None:  # FMI min/max: the master refuses a parameter value outside before the run
+            typed = real if real is not None else sv.find("Integer")
+            if typed is None:
+                raise BuildError(f"{class_name}: LIMITS of {name!r}, which is neither Real nor Integer")
+            for attr, bound in zip(("min", "max"), bounds, strict=True):
+                if bound is not None:
+                    typed.set(attr, repr(float(bound)) if real is not None else str(int(bound)))
     if used:
         pos = list(root).index(cs) + 1
         root.insert(pos, _unit_definitions(used))

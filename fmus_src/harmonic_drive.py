@@ -33,6 +33,19 @@ class HarmonicDrive(SadaSlave):
     description = ("Harmonic Drive 1:N after Taghirad & Belanger 1998: compliance (linear or K1/K2/K3, "
                    "Dahl hysteresis), damping, bearing and mesh friction, backlash, kinematic error")
 
+    # FMI min/max of the parameters with a physical range (build_fmus.py declares them in the
+    # modelDescription; the master refuses a value outside before the run)
+    LIMITS = {
+        "ratio": (1, None), "stiffness_k1": (0.0, None), "stiffness_k2": (0.0, None), "stiffness_k3": (0.0, None),
+        "torque_t1": (0.0, None), "torque_t2": (0.0, None), "stiffness": (0.0, None),
+        "structural_damping": (0.0, None), "output_inertia": (0.0, None), "input_bearing_coulomb": (0.0, None),
+        "input_bearing_viscous": (0.0, None), "mesh_static": (0.0, None), "mesh_coulomb": (0.0, None),
+        "mesh_stribeck_velocity": (0.0, None), "mesh_viscous": (0.0, None), "output_bearing_coulomb": (0.0, None),
+        "output_bearing_viscous": (0.0, None), "backlash": (0.0, None), "load_inertia": (0.0, None),
+        "stiffness_hysteresis": (0.0, None), "bearing_ripple_order": (0.0, None), "input_presliding": (0.0, None),
+        "output_presliding": (0.0, None), "smooth_velocity_input": (0.0, None),
+        "smooth_velocity_output": (0.0, None), "input_time_reference": (0.0, 1.0),
+    }
     PARAMETERS = (
         # --- datasheet [harmonic_drive], same names and values ---
         ("ratio", 160, "", "Reduction ratio N (wave generator turns per output turn)"),

@@ -56,6 +56,11 @@ def _mat_mul(a, b):
 class InterfaceLoads(SadaSlave):
     description = "Interface loads: sum of the housing loads, optional second-order mount"
 
+    # FMI min/max of the parameters with a physical range (build_fmus.py declares them in the
+    # modelDescription; the master refuses a value outside before the run)
+    LIMITS = {
+        "mount_frequency": (0.0, None), "mount_damping": (0.0, None),
+    }
     PARAMETERS = (
         ("mount_frequency", 0.0, "Hz", "Natural frequency of the mount/dynamometer (0: off, plain sum)"),
         ("mount_damping", 0.05, "1", "Damping ratio of the mount/dynamometer"),

@@ -55,6 +55,8 @@ class SadaSlave(Fmi2Slave):
     initial outputs) and ``advance(t, h)`` (one macro step).
     """
 
+    LIMITS: dict = {}  # parameter -> (min, max), None: no bound (FMI min/max, declared by build_fmus.py)
+
     # Per-instance caches of get/set_real, outside __dict__ so that no state snapshot holds them.
     __slots__ = ("_getters", "_setters")
 
@@ -104,7 +106,11 @@ class SadaSlave(Fmi2Slave):
                                         initial=Fmi2Initial.exact, description=desc))
             units[name] = unit
             deps[name] = tuple(depends_on)
-        self.sada_meta = {"units": units, "dependencies": deps}
+        declared = {p[0] for p in self.PARAMETERS}
+        for name in self.LIMITS:
+            if name not in declared:
+                raise ValueError(f"{type(self).__name__}.LIMITS names unknown parameter {name!r}")
+        self.sada_meta = {"units": units, "dependencies": deps, "limits": dict(self.LIMITS)}
         # Fast value access for get/set: pythonfmu's generic versions build a getter lambda
         # call per variable; the step loop calls these once per unit and step.
         self._real_names = tuple(v.name if isinstance(v, Real) else None for v in self.vars.values())

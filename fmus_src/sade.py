@@ -42,6 +42,14 @@ INDEX_ULP = 1.0e-15
 class Sade(SadaSlave):
     description = "Drive electronics: micro/full-step references, DAC, discrete PI current loop"
 
+    # FMI min/max of the parameters with a physical range (build_fmus.py declares them in the
+    # modelDescription; the master refuses a value outside before the run)
+    LIMITS = {
+        "supply_voltage": (0.0, None), "microsteps": (1, 256), "peak_current": (0.0, None),
+        "peak_voltage": (0.0, None), "step_rate": (0.0, None), "direction": (-1, 1), "controller_rate": (0.0, None),
+        "kp": (0.0, None), "ki": (0.0, None), "dac_bits": (0, 32), "dac_full_scale": (0.0, None),
+        "gain_error_coil2": (-1.0, None), "width": (0.0, 1.0), "coil_resistance": (0.0, None),
+    }
     PARAMETERS = (
         ("supply_voltage", 28.0, "V", "Supply (bus) voltage: output saturation +-supply_voltage"),
         ("mode", "microstep", "", "Control mode: microstep | fullstep_current | fullstep_voltage"),

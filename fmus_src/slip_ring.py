@@ -31,6 +31,12 @@ _MASK64 = (1 << 64) - 1
 class SlipRing(SadaSlave):
     description = "Slip ring: LuGre static+viscous brush friction with optional brush noise"
 
+    # FMI min/max of the parameters with a physical range (build_fmus.py declares them in the
+    # modelDescription; the master refuses a value outside before the run)
+    LIMITS = {
+        "coulomb": (0.0, None), "viscous": (0.0, None), "noise_rms": (0.0, None), "noise_bandwidth": (0.0, None),
+        "presliding": (0.0, None), "smooth_velocity": (0.0, None),
+    }
     PARAMETERS = (
         ("coulomb", 0.05, "N.m", "Brush Coulomb (= static) friction torque Fc"),
         ("viscous", 0.05, "N.m.s/rad", "Brush viscous friction coefficient"),

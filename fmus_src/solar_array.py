@@ -40,6 +40,12 @@ COUPLING_LIMIT = 0.1  # docs/architecture.md section 4: coupling frequency of a 
 class SolarArray(SadaSlave):
     description = "Solar array: first torsional mode on a spring+damper to the root, CoG cross loads"
 
+    # FMI min/max of the parameters with a physical range (build_fmus.py declares them in the
+    # modelDescription; the master refuses a value outside before the run)
+    LIMITS = {
+        "inertia": (0.0, None), "first_frequency": (0.0, None), "damping_ratio": (0.0, None),
+        "hub_inertia": (0.0, None), "mass": (0.0, None), "input_time_reference": (0.0, 1.0),
+    }
     PARAMETERS = (
         ("inertia", 150.0, "kg.m2", "Modal inertia J of the first torsional mode about z"),
         ("first_frequency", 1.5, "Hz", "First torsional frequency f1, clamped at the root"),

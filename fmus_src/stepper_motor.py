@@ -26,6 +26,14 @@ TWO_PI = 2.0 * math.pi
 class StepperMotor(SadaSlave):
     description = "2-phase hybrid stepper motor, paper Eq. 1-2 with detent, harmonics, saturation"
 
+    # FMI min/max of the parameters with a physical range (build_fmus.py declares them in the
+    # modelDescription; the master refuses a value outside before the run)
+    LIMITS = {
+        "rotor_teeth": (1, None), "torque_constant": (0.0, None), "resistance": (0.0, None),
+        "inductance": (0.0, None), "rotor_inertia": (0.0, None), "viscous_damping": (0.0, None),
+        "hysteresis_torque": (0.0, None), "hysteresis_stiffness": (0.0, None), "saturation_current": (0.0, None),
+        "reference_temperature": (-273.15, None), "temperature": (-273.15, None), "smooth_velocity": (0.0, None),
+    }
     PARAMETERS = (
         ("rotor_teeth", 50, "", "Number of rotor teeth Nr (full step = pi/(2 Nr))"),
         ("torque_constant", 0.6, "N.m/A", "Torque constant Km at reference temperature (= back-EMF V.s/rad)"),

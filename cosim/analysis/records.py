@@ -60,8 +60,9 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
     Errors (each an :class:`InputError` naming the file and, where there is one, the line):
     no file, not UTF-8 text, NUL bytes or malformed CSV, no header, first column not ``time``,
     empty or duplicate column names, a row with the wrong number of values, a value that is
-    not a number, NaN or Inf, a value beyond 1e100 in magnitude, fewer than two samples, time not increasing or not uniform,
-    and the sidecar's problems (see :func:`read_sidecar`, channel units, sampling rate)."""
+    not a number, NaN or Inf, a value beyond 1e100 in magnitude, fewer than two samples, time
+    not increasing or not uniform, and the sidecar's problems (see :func:`read_sidecar`, channel
+    units, sampling rate)."""
     path = Path(path)
     name = str(path)
     try:

@@ -58,12 +58,32 @@ def _fmu_variables(path: Path) -> dict | None:
     """name -> (typed start value or None, causality, type) of an FMU; None if it cannot be read
     (the hardened reader's error is raised again, with its reason, when a run loads the unit)."""
     from cosim.fmi.description import read_description
+    from cosim.fmi.unit import declared_bound
 
     try:
         desc = read_description(path)
     except InputError:
         return None
-    return {v.name: (desc.starts.get(v.name), v.causality, v.type) for v in desc.md.modelVariables}
+    return {v.name: (desc.starts.get(v.name), v.causality, v.type,
+                     declared_bound(getattr(v, "min", None)), declared_bound(getattr(v, "max", None)))
+            for v in desc.md.modelVariables}
+
+
+def check_ranges(spec, runs: list[dict], variables) -> None:
+    """Every run's value of a parameter within the FMU's declared min/max, before any run (a level of
+    -3 A peak current would otherwise run "ok" and enter the sensitivity ranking)."""
+    lines = {f.parameter: f.line for f in spec.factors}
+    for i, r in enumerate(runs):
+        for p, value in r.items():
+            unit, name = p.split(".", 1)
+            var = variables(unit) if unit != "experiment" else None
+            if not var or name not in var or isinstance(value, bool) or not isinstance(value, int | float):
+                continue
+            lo, hi = var[name][3], var[name][4]
+            if (lo is not None and value < lo) or (hi is not None and value > hi):
+                rng = f"[{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}]"
+                raise InputError(f"factor {p}: run {i} sets {value!r}, outside the declared range {rng} of "
+                                 f"{name} in the unit's FMU", file=str(spec.path), line=lines.get(p))
 
 
 def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dict | None = None) -> DoePlan:
@@ -141,6 +161,7 @@ def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dic
                 raise InputError(f"factor {f.parameter}: nominal value {v!r} is not a number", file=str(spec.path),
                                  line=f.line)
     runs = build_design(spec, nominal_of, spreads if spec.design == "monte_carlo" else None)
+    check_ranges(spec, runs, variables)
     # analysis settings: the scenario's [analysis], then the DoE's
     settings = dict(sc.analysis)
     if isinstance(settings.get("requirement"), str):

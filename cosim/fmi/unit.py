@@ -89,6 +89,27 @@ class Variable:
     unit: str | None
     start: object  # typed (float, int, bool, str) or None: cosim.fmi.description.typed_start
     description: str
+    min: float | None = None  # the declared FMI min / max (numeric variables), None when not declared
+    max: float | None = None
+
+    def out_of_range(self, value) -> str:
+        """Why ``value`` is outside the declared [min, max] ('' if inside or none is declared)."""
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            return ""
+        if self.min is not None and value < self.min:
+            return f"{value!r} is below its declared min {self.min:g}"
+        if self.max is not None and value > self.max:
+            return f"{value!r} is above its declared max {self.max:g}"
+        return ""
+
+
+def declared_bound(text) -> float | None:
+    """A model description's min or max attribute as a number (None if absent or not a number)."""
+    try:
+        x = float(text)
+    except (TypeError, ValueError):
+        return None
+    return x if x == x else None
 
 
 def _float_type(t: str) -> str:
@@ -145,6 +166,7 @@ class Unit:
                 getattr(v, "unit", None) or (v.declaredType.unit if getattr(v, "declaredType", None)
                                              is not None and hasattr(v.declaredType, "unit") else None),
                 desc.starts.get(v.name), v.description or "",
+                declared_bound(getattr(v, "min", None)), declared_bound(getattr(v, "max", None)),
             )
         self.guid = getattr(self.md, "guid", None) or getattr(self.md, "instantiationToken", None)
         if not self.guid:

@@ -104,6 +104,10 @@ class System:
                     raise InputError(f"units.{name}.{p} is String, got {value!r}", file=self.file, line=line)
                 if v.type == "Boolean" and not isinstance(value, bool):
                     raise InputError(f"units.{name}.{p} is Boolean, got {value!r}", file=self.file, line=line)
+                if why := v.out_of_range(value):
+                    unit = f" {v.unit}" if v.unit else ""
+                    raise InputError(f"units.{name}.{p}: {why}{unit} ({self.units[name].path.name})",
+                                     file=self.file, line=line)
 
     def _check_connections(self) -> None:
         for c in self.connections:
