@@ -377,7 +377,7 @@ def test_crashed_worker_and_failing_unit_do_not_lose_the_sweep(tmp_path, all_fmu
         experiment.stop = 0.1
         [[factor]]
         parameter = "motor.inductance"
-        levels = [0.02, 0.021, -1.0, 0.022]
+        levels = [0.02, 0.021, 0.0, 0.022]
         [analysis]
         channels = ["Tz"]
         settle_time = 0.02
@@ -388,7 +388,7 @@ def test_crashed_worker_and_failing_unit_do_not_lose_the_sweep(tmp_path, all_fmu
     rows = read_summary(out)
     assert [r["status"] for r in rows] == ["ok", "failed", "failed", "ok"], [(r["status"], r["error"]) for r in rows]
     assert "SIGSEGV" in rows[1]["error"]
-    assert "unit 'motor'" in rows[2]["error"]  # inductance < 0: the unit refuses to initialise
+    assert "unit 'motor'" in rows[2]["error"]  # inductance 0 (inside min 0): the unit refuses
     assert res.ok == 2 and res.failed == 2
     # --resume skips failed runs; --retry-failed runs them again (with the normal task)
     res = run_doe(doe, out, workers=2, resume=True, progress=False, figures=False, fmu_dir=all_fmus)

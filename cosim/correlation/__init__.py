@@ -39,8 +39,8 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
     """
     rec = read_record(record_path, require_sidecar=True)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     cor = Correlator(rec, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
+    out.mkdir(parents=True, exist_ok=True)  # after the record and model were checked: a refusal writes nothing
     cor.echo = echo
     try:
         cor.run()

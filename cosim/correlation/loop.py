@@ -96,6 +96,24 @@ class Accepted:
     held_out_fraction: float
 
 
+MIN_RECORD_S = 2.0  # s: a fit window and a held-out part of at least 1 s each (a 1 s window resolves 5 Hz lines)
+MIN_RECORD_SAMPLES = 256
+
+
+def check_record_for_correlation(record: Record, t: np.ndarray, fs: float, model_rate: float) -> None:
+    """Refuse, before any model run, a record a correlation cannot use, with the number that is wrong."""
+    where = str(record.path)
+    duration = len(t) / fs  # s: n samples cover n sampling intervals
+    if len(t) < MIN_RECORD_SAMPLES or duration < MIN_RECORD_S:
+        raise InputError(f"the record holds {len(t)} samples over {duration:.4g} s; a correlation needs at least "
+                         f"{MIN_RECORD_S:g} s and {MIN_RECORD_SAMPLES} samples (a fit window and a held-out part)",
+                         file=where)
+    if fs > model_rate:
+        raise InputError(f"the record is sampled at {fs:g} Hz, faster than the model's {model_rate:g} Hz (1 / step): "
+                         f"resample it to at most {model_rate:g} Hz, or run the model with a smaller step "
+                         "(--scenario with a smaller experiment.step)", file=where)
+
+
 class Correlator:
     """One record against one model scenario; the context every effect is given."""
 
@@ -128,6 +146,7 @@ class Correlator:
         self.meas_full = dict(chans)
         self.t_full = self.rec.time - self.rec.time[0]
         n = len(self.t_full)
+        check_record_for_correlation(record, self.t_full, self.fs, 1.0 / sc.experiment.step)
         want = int(round(self.s.fit_window * self.fs)) if self.s.fit_window else n
         self.fit_n = max(16, min(want, int(round(2 * n / 3))))
         x = self.meas_full[self.primary]
@@ -149,6 +168,11 @@ class Correlator:
         self.notes: list[str] = []
         self.log: list[str] = []
         self.echo = None  # callable(str): progress lines as the loop goes (the command line prints them)
+        if 0.4 * self.fs < self.s.f_max:
+            self.notes.append(f"the record is sampled at {self.fs:g} Hz: lines are compared up to 0.4 fs = "
+                              f"{0.4 * self.fs:g} Hz only, not to the {self.s.f_max:g} Hz asked for (above 0.4 fs "
+                              "the facility's anti-alias filter shapes the record); effects whose signature lies "
+                              "above it cannot be seen")
         self._t0 = time.perf_counter()
 
     # --- parameters -----------------------------------------------------------------------

@@ -1,0 +1,51 @@
+"""Records a correlation cannot use are refused before any model run, with the number that is wrong;
+a record too slow for the asked band is correlated over what it can show, and the report says so.
+
+It used to write a full report for a record of 10 samples, add an effect from a 100 Hz record
+without a word about the 500 Hz band, and die with an internal error at 200 kHz.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from cosim.analysis.records import read_record
+from cosim.cli import main
+from cosim.correlation.loop import Correlator
+
+SIDECAR = (ROOT / "examples" / "measured" / "E1.toml").read_text()
+
+
+def _record(tmp_path, fs: float, duration: float, name: str = "r"):
+    t = np.arange(int(round(fs * duration))) / fs
+    x = 0.03 * np.sin(2 * np.pi * 12.5 * t)
+    csv = tmp_path / f"{name}.csv"
+    csv.write_text("time,Tz\n" + "".join(f"{a:.9f},{b:.6e}\n" for a, b in zip(t, x, strict=True)))
+    (tmp_path / f"{name}.toml").write_text(SIDECAR.replace("sampling_rate = 2000.0", f"sampling_rate = {fs}"))
+    return csv
+
+
+@pytest.mark.parametrize("fs, duration, words", [
+    (2000.0, 10 / 2000.0, "the record holds 10 samples over 0.005 s; a correlation needs at least 2 s"),
+    (2000.0, 1.5, "holds 3000 samples over 1.5 s"),
+    (20000.0, 2.5, "sampled at 20000 Hz, faster than the model's 10000 Hz (1 / step): resample it"),
+])
+def test_unusable_record_is_refused_before_any_run(all_fmus, tmp_path, capsys, fs, duration, words):
+    rec = _record(tmp_path, fs, duration)
+    out = tmp_path / "out"
+    assert main(["correlate", str(rec), "-o", str(out), "--fmu-dir", str(all_fmus), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert words in err and str(rec) in err, err
+    assert not out.exists()
+
+
+def test_slow_record_says_which_band_it_can_show(all_fmus, tmp_path):
+    cor = Correlator(read_record(_record(tmp_path, 100.0, 6.0), require_sidecar=True), fmu_dir=all_fmus)
+    try:
+        assert cor.f_hi == pytest.approx(40.0)
+        assert any("sampled at 100 Hz: lines are compared up to 0.4 fs = 40 Hz only, not to the 500 Hz" in n
+                   for n in cor.notes), cor.notes
+    finally:
+        cor.runner.close()
