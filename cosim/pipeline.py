@@ -25,7 +25,7 @@ MIN_SAMPLES = 16  # fewer samples cannot give a spectrum (cosim.analysis.spectra
 
 
 def simulate(scenario, *, record: list[str] | None = None, decimation: int | None = None,
-             progress: bool | None = False, extract: Callable[[Path], Path] | None = None):
+             progress: bool | None = False, extract: Callable[[Path], Path] | None = None, sink=None):
     """Run ``scenario`` and return its :class:`cosim.engine.master.RunResult` (units always freed).
 
     Parameters
@@ -35,6 +35,7 @@ def simulate(scenario, *, record: list[str] | None = None, decimation: int | Non
     progress : progress bar (None: the scenario's setting).
     extract : extraction of the FMU archives (``Path -> folder``) for every unit, e.g. a worker's
         cache; None: :func:`cosim.fmi.archive.safe_extract`.
+    sink : a :class:`cosim.engine.observers.stream.RowSink` that receives the rows while the run goes.
     """
     from cosim.engine.master import Master
     from cosim.model.system import System
@@ -43,7 +44,7 @@ def simulate(scenario, *, record: list[str] | None = None, decimation: int | Non
     if extract is not None:
         for unit in system.units.values():  # before the master instantiates them
             unit.extract = extract
-    master = Master(system, record=record, decimation=decimation, progress=progress)
+    master = Master(system, record=record, decimation=decimation, progress=progress, sink=sink)
     try:
         return master.run()
     finally:
@@ -155,13 +156,15 @@ def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bo
     """
     from cosim.analysis.output_dir import OutputFolder
     from cosim.analysis.report import analysis_settings, write_analysis
-    from cosim.analysis.results import write_results
+    from cosim.analysis.results import CsvStream, write_results
 
     bands, requirement, settle, wanted = analysis_settings(scenario.analysis, scenario.path.parent)
     with OutputFolder(out_dir) as staged:  # checked (path, writable, not locked) before the run
+        # the rows go to the staged results.csv as they are recorded: a SIGKILL leaves them, marked INCOMPLETE
+        stream = CsvStream(staged.path / "results.csv")
         result = simulate(scenario, progress=progress if progress is not None else scenario.experiment.progress,
-                          extract=extract)
-        meta = write_results(result, scenario, staged.path)
+                          extract=extract, sink=stream)
+        meta = write_results(result, scenario, staged.path, streamed=stream)
         report: dict = {"run": meta}
         if analysis and can_analyse(result):
             channels = pick_channels(result.columns, result.data, wanted)

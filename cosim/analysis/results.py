@@ -11,14 +11,46 @@ import numpy as np
 from cosim.analysis import json_out
 from cosim.engine.master import RunResult
 
+CSV_FORMAT = "%.17g"  # full double precision: a row read back is the row computed
+
+
+def csv_header(columns: list[str]) -> str:
+    """The header line of ``results.csv`` (without its newline)."""
+    return ",".join(["time"] + list(columns))
+
 
 def write_csv(result: RunResult, path: Path) -> Path:
     """Write time and every recorded column; full double precision (%.17g)."""
     path = Path(path)
-    header = ",".join(["time"] + result.columns)
     table = np.column_stack([result.time, result.data]) if len(result.time) else np.zeros((0, 1 + len(result.columns)))
-    np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.17g")
+    np.savetxt(path, table, delimiter=",", header=csv_header(result.columns), comments="", fmt=CSV_FORMAT)
     return path
+
+
+class CsvStream:
+    """A :class:`cosim.engine.observers.stream.RowSink` that appends the rows to ``results.csv`` as the
+    run records them (flushed to the operating system: a SIGKILL keeps them), in exactly the format
+    of :func:`write_csv`, so a run that ends writes nothing again (:attr:`rows_written`)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.rows_written = 0
+        self._fh = None
+
+    def begin(self, columns: list[str]) -> None:
+        self._fh = open(self.path, "w")
+        self._fh.write(csv_header(columns) + "\n")
+        self._fh.flush()
+
+    def rows(self, times: np.ndarray, data: np.ndarray) -> None:
+        np.savetxt(self._fh, np.column_stack([times, data]), delimiter=",", fmt=CSV_FORMAT)
+        self._fh.flush()
+        self.rows_written += len(times)
+
+    def end(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
 
 def _mat_name(col: str) -> str:
@@ -65,11 +97,13 @@ def run_metadata(result: RunResult, scenario) -> dict:
     }
 
 
-def write_results(result: RunResult, scenario, out_dir: Path) -> dict:
+def write_results(result: RunResult, scenario, out_dir: Path, streamed: CsvStream | None = None) -> dict:
+    """``results.csv`` (unless ``streamed`` already holds every row), ``results.mat``, ``results.meta.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = run_metadata(result, scenario)
-    write_csv(result, out_dir / "results.csv")
+    if streamed is None or streamed.path != out_dir / "results.csv" or streamed.rows_written != len(result.time):
+        write_csv(result, out_dir / "results.csv")
     write_mat(result, out_dir / "results.mat", meta)
     (out_dir / "results.meta.json").write_text(json_out.dumps(meta, indent=2))
     return meta

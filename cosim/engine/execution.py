@@ -24,6 +24,7 @@ bit-identical to the Python loop.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import time as _time
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ import cosim.engine.steploop as steploop
 from cosim.engine.algorithms import algorithm_class
 from cosim.engine.observers import BondLedger, BondMonitor, Progress, RealTimePacer, Recorder
 from cosim.engine.observers.real_time import steps_per_deadline
+from cosim.engine.observers.stream import Stream
 from cosim.engine.wiring import Wiring
 from cosim.errors import InputError, Terminated, UnitFailure, UnitRefused
 from cosim.fmi.unit import check_all_outputs
@@ -126,7 +128,7 @@ class Execution:
     TIMING_PARAMETER = "input_time_reference"
 
     def __init__(self, system: System, record: list[str] | None = None, decimation: int | None = None,
-                 progress: bool | None = None):
+                 progress: bool | None = None, sink=None):
         self.system = system
         sc = system.scenario
         self.exp = sc.experiment
@@ -143,6 +145,8 @@ class Execution:
         self.step_loop_note = ""  # why not native, when it could have been
         self._observers: list = []
         self._started = False
+        self.sink = sink  # a RowSink (cosim.engine.observers.stream) that receives the rows as they are recorded
+        self.stream_interval_s = 1.0  # wall time between two hand-overs to the sink at most
 
     def add_observer(self, observer) -> None:
         """Call ``observer`` (:class:`cosim.engine.observers.Observer`) at every step of the next
@@ -243,6 +247,7 @@ class Execution:
         bonds = BondMonitor(self.system.bonds, w.U, w.Y, w.y_index, w.u_index)
         bond_cols = BondLedger.columns(bonds.bonds)
         cap = max(n_steps // dec + 2, 1024) if variable else n_steps // dec + 2
+        check_memory(cap, len(columns) + len(bond_cols) + 1, self.system.scenario)
         recorder = Recorder(w.Y, rec_idx, len(bond_cols), dec, cap, exp.start, every_step=variable)
         ledger = BondLedger(bonds, recorder, None if variable else exp.step, min(n_steps, BLOCK))
         progress = Progress(None if variable else n_steps) if self.progress else None
@@ -253,8 +258,10 @@ class Execution:
         if exp.real_time:
             every = 1 if variable else steps_per_deadline(exp.step)
             pacer = RealTimePacer(exp.real_time, every, cap if variable else n_steps // every + 1)
-        observers = [recorder] + ([ledger] if bonds.n else []) + ([progress] if progress is not None else []) \
-            + self._observers + ([pacer] if pacer is not None else [])
+        stream = Stream(self.sink, recorder, columns + bond_cols, BLOCK, self.stream_interval_s,
+                        ledger=ledger if bonds.n else None) if self.sink is not None else None
+        observers = [recorder] + ([ledger] if bonds.n else []) + ([stream] if stream is not None else []) \
+            + ([progress] if progress is not None else []) + self._observers + ([pacer] if pacer is not None else [])
         alg.initialize()
         native = self._native_loop(alg.native_schedule(), recorder, ledger)
         self.step_loop = "native" if native is not None else "python"
@@ -267,7 +274,7 @@ class Execution:
             for o in observers:
                 o.simulation_initialized(exp.start)
             if native is not None:
-                self._run_native(native, state, n_steps, interrupt, recorder, ledger, progress, pacer)
+                self._run_native(native, state, n_steps, interrupt, recorder, ledger, progress, pacer, stream)
             else:
                 self._run_python(state, n_steps, interrupt, observers)
         except UnitFailure as exc:
@@ -340,7 +347,8 @@ class Execution:
                                    batch.y_idx if batch is not None else None)
 
     def _run_native(self, native, state: _State, n_steps: int, interrupt: _Interrupt, recorder: Recorder,
-                    ledger: BondLedger, progress: Progress | None, pacer: RealTimePacer | None = None) -> None:
+                    ledger: BondLedger, progress: Progress | None, pacer: RealTimePacer | None = None,
+                    stream: Stream | None = None) -> None:
         """Blocks of steps in C: the schedule's calls, the NaN/Inf guard, the recorder's rows and
         the bond ledger's capture, per block one ctypes call.  In real time a block ends at every
         deadline and the pacer waits after it."""
@@ -379,11 +387,29 @@ class Execution:
                     u.time = t + h
                 check_all_outputs(self.units.values())  # names the unit where it started
                 raise UnitFailure("master", t + h, "an output is not finite")
+            if stream is not None:
+                stream.block_complete(k, t)
             if pacer is not None and (k % block == 0 or k == n_steps):
                 pacer.block_complete(k, t)
 
 
 Master = Execution  # the historical name
+
+MEMORY_FRACTION = 0.5  # of the memory available now that the recorded results may take
+
+
+def check_memory(rows: int, columns: int, scenario) -> None:
+    """Refuse, before the run, results that cannot fit in memory (rows x columns of float64)."""
+    need = rows * columns * 8
+    try:
+        avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not on this system: no estimate
+        return
+    if need > MEMORY_FRACTION * avail:
+        raise InputError(f"the recorded results would take {need / 2**30:.3g} GiB ({rows} rows x {columns} columns "
+                         f"of 8 bytes), more than half the {avail / 2**30:.3g} GiB available: record fewer variables "
+                         "(record.variables), decimate (record.decimation) or shorten the run",
+                         file=str(scenario.path))
 
 
 def run_scenario(scenario, record=None, decimation=None, progress=None) -> RunResult:

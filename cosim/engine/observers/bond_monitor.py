@@ -199,6 +199,7 @@ class BondLedger:
         return cols
 
     def simulation_initialized(self, t0: float) -> None:
+        self.final = 1  # recorded rows whose residual columns are final (row 0: zeros)
         if self.batch is None:
             self.mon.start()
 
@@ -211,6 +212,7 @@ class BondLedger:
                 batch.mark(rec.row)
             if full:
                 batch.flush(h, rec.data, ncr)
+                self.final = rec.n
             return
         mon = self.mon
         mon.update(h)
@@ -218,6 +220,7 @@ class BondLedger:
             row = rec.data[rec.row]
             row[ncr::2] = mon.e_cum
             row[ncr + 1::2] = mon.p_cum
+        self.final = rec.n
         mon.start()  # the end of this step is the start of the next: nothing changes Y in between
 
     def block_complete(self, k0: int, done: int, first_row: int, rows: int, dec: int) -> None:
@@ -231,11 +234,13 @@ class BondLedger:
         batch.j = j0 + done
         if batch.j == batch.size:
             batch.flush(self.h, self.rec.data, self.rec.n_vars)
+            self.final = self.rec.n
 
     def simulation_finished(self) -> None:
         # the steps completed before a failure or Ctrl-C count too
         if self.batch is not None:
             self.batch.flush(self.h, self.rec.data, self.rec.n_vars)
+        self.final = self.rec.n
 
     def summary(self) -> dict:
         return self.mon.summary()
