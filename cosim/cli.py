@@ -39,12 +39,28 @@ def _parse_set(items: list[str]) -> dict[str, object]:
     return out
 
 
+def _figure_lines(enabled: bool, t0: float):
+    """A callback that prints one line per figure written, with the time since ``t0`` (stderr, only
+    on a terminal), or None."""
+    if not enabled or not sys.stderr.isatty():
+        return None
+    import time
+
+    def on_figure(path: Path) -> None:
+        print(f"  [{time.perf_counter() - t0:6.1f} s] figure {path.name}", file=sys.stderr, flush=True)
+
+    return on_figure
+
+
 def cmd_run(args) -> int:
+    import time
+
     from cosim.analysis.records import CHANNEL_UNITS
     from cosim.analysis.requirements import verdict_line
     from cosim.model.scenario import load_scenario
     from cosim.pipeline import run_to_folder
 
+    t0 = time.perf_counter()
     overrides = _parse_set(args.set)
     if args.stop is not None:
         overrides["experiment.stop"] = args.stop
@@ -62,7 +78,8 @@ def cmd_run(args) -> int:
     if args.fmu_dir:
         use_fmu_dir(sc, Path(args.fmu_dir))
     done = run_to_folder(sc, args.output, analysis=not args.no_analysis, figures=not args.no_figures,
-                         progress=not args.no_progress and sc.experiment.progress)
+                         progress=not args.no_progress and sc.experiment.progress,
+                         on_figure=_figure_lines(not args.no_progress, t0))
     result, report, out = done.result, done.report, done.folder
     print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall, "
           f"{(result.time[-1] - result.time[0]) / max(result.wall_time, 1e-9):.2f} x real time -> {out}")
@@ -74,6 +91,9 @@ def cmd_run(args) -> int:
         top = r["lines"][0] if r["lines"] else None
         line = f", strongest line {top['amplitude']:.3g} {unit} at {top['freq_hz']:.4g} Hz" if top else ""
         print(f"  {ch}: rms {r['rms']:.3g} {unit}{line}" + (f", {verdict}" if verdict else ""))
+    total = time.perf_counter() - t0
+    print(f"  total {total:.1f} s wall: simulation {result.wall_time:.1f} s, loading, results, analysis and "
+          f"figures {max(total - result.wall_time, 0.0):.1f} s")
     if not result.completed:
         print(f"error: {result.error} (results up to the failure are in {out})", file=sys.stderr)
         return 130 if result.stop_reason == "interrupted" else 1
@@ -130,7 +150,8 @@ def cmd_correlate(args) -> int:
     t0 = time.perf_counter()
     rep = correlate(args.record, args.output, scenario=args.scenario, fmu_dir=args.fmu_dir, settings=settings,
                     figures=not args.no_figures,
-                    echo=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)))
+                    echo=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)),
+                    progress=None if args.no_progress else (lambda p: print(p.line(), file=sys.stderr, flush=True)))
     ch = next(iter(rep["error_before"]))
     eb, ea = rep["error_before"][ch], rep["error_after"][ch]
     print(f"{rep['record']}: {len(rep['effects_added'])} effect(s) added, {len(rep['parameter_updates'])} "
@@ -158,12 +179,24 @@ def cmd_doe(args) -> int:
     res = run_doe(args.doe, args.output, options)
     print(f"{Path(args.doe).name}: {res.n_runs} runs ({len(res.ran)} ran, {len(res.skipped)} done before), "
           f"{res.ok} ok, {res.failed} failed, {res.wall_time:.1f} s wall -> {res.out_dir}")
-    for ch, bands in res.sensitivity.get("channels", {}).items():
+    sens = res.sensitivity
+    if sens.get("status") == "not evaluated":
+        print(f"  sensitivity not evaluated: {sens['reason']}")
+    elif sens.get("channels"):
+        from cosim.doe.sensitivity import LEVEL_MEANS
+
+        how = ("level means of the complete full factorial" if sens["main_effects"] == LEVEL_MEANS
+               else "linear regression on the standardised parameters, +- 95 % interval")
+        print(f"  sensitivity from {sens['runs']} of {sens['runs_planned']} runs; main effects: {how}")
+    for ch, bands in sens.get("channels", {}).items():
         for band, entry in bands.items():
             if entry["ranking"]:
                 top = entry["ranking"][0]
+                ci = top.get("main_effect_ci_db")
+                fit = f", R^2 {entry['r2']:.2f}" if ci is not None and entry.get("r2") is not None else ""
                 print(f"  {ch} {band}: levels span {entry['level_range_db']:.1f} dB; most sensitive to "
-                      f"{top['parameter']} (SRC {top['src']:+.2f}, main effect {top['main_effect_db']:.1f} dB)")
+                      f"{top['parameter']} (SRC {top['src']:+.2f}, main effect {top['main_effect_db']:.1f}"
+                      + (f" +- {ci:.1f}" if ci is not None else "") + f" dB{fit})")
     if res.interrupted:
         print(f"error: interrupted; finished runs are in {res.out_dir}, continue with --resume", file=sys.stderr)
         return 130

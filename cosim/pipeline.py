@@ -146,13 +146,17 @@ class FolderRun:
 
 
 def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bool = True,
-                  progress: bool | None = None, extract: Callable[[Path], Path] | None = None) -> FolderRun:
+                  progress: bool | None = None, extract: Callable[[Path], Path] | None = None,
+                  on_figure: Callable[[Path], None] | None = None) -> FolderRun:
     """Run ``scenario`` and write ``results.csv``, ``.mat``, ``.meta.json``, ``report.json`` and figures.
 
     A run that stopped early (unit failure, Ctrl-C) is written and analysed up to where it stopped,
     so what was recorded can be looked at; a run without load channels or with fewer than 16
-    samples gets a ``report.json`` with its metadata only.
+    samples gets a ``report.json`` with its metadata only.  The spectra's lines are labelled with
+    the drive orders of the scenario's SADE (:func:`cosim.analysis.drive_orders.scenario_drive`);
+    ``on_figure`` is called with each figure's path (in the staging folder) once it is written.
     """
+    from cosim.analysis.drive_orders import scenario_drive
     from cosim.analysis.output_dir import OutputFolder
     from cosim.analysis.report import analysis_settings, write_analysis
     from cosim.analysis.results import write_results
@@ -168,7 +172,8 @@ def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bo
             # the analysis layer writes report.json and the figures (what analyse computes, plus files)
             report = write_analysis(result.time, channels, staged.path, bands, requirement, settle,
                                     figures=figures, title=scenario.path.stem, name="report.json",
-                                    extra={"run": meta}, not_evaluated=stopped_early(result, scenario.experiment.stop))
+                                    extra={"run": meta}, not_evaluated=stopped_early(result, scenario.experiment.stop),
+                                    drive=scenario_drive(scenario) if figures else None, on_figure=on_figure)
         else:
             (staged.path / "report.json").write_text(json.dumps(report, indent=2))
         staged.commit(result.completed, stopped_early(result, scenario.experiment.stop))

@@ -8,7 +8,7 @@ requirement's highest band edge, else the highest analysis band); every axis has
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -38,9 +38,14 @@ def analysis_f_max(requirement: Requirement | None, bands, fs: float) -> float:
     return min(max(edges), fs / 2) if edges else fs / 2
 
 
-def line_labels(lines: list[dict], n: int = 8) -> list[tuple[float, float, str]]:
+def line_labels(lines: list[dict], n: int = 8,
+                namer: Callable[[float], str | None] | None = None) -> list[tuple[float, float, str]]:
     """Labels for the ``n`` strongest lines: lines within 3 % of each other share one label
-    ("22.6/23.2/24.2 Hz") placed at the strongest, so that labels do not print over each other."""
+    ("22.6/23.2/24.2 Hz") placed at the strongest, so that labels do not print over each other.
+
+    ``namer``: ``f -> name or None`` of the drive order a line sits on (mathtext,
+    :func:`cosim.analysis.drive_orders.order_namer`); the label then ends with the names of its lines
+    ("23.7 Hz $f_\\mu$")."""
     groups: list[list[dict]] = []
     for ln in sorted(lines, key=lambda d: -d["amplitude"])[:n]:
         for g in groups:
@@ -51,23 +56,86 @@ def line_labels(lines: list[dict], n: int = 8) -> list[tuple[float, float, str]]
             groups.append([ln])
     out = []
     for g in groups:
-        freqs = "/".join(f"{d['freq_hz']:.3g}" for d in sorted(g, key=lambda d: d["freq_hz"]))
-        out.append((g[0]["freq_hz"], g[0]["amplitude"], f"{freqs} Hz"))
+        ordered = sorted(g, key=lambda d: d["freq_hz"])
+        freqs = "/".join(f"{d['freq_hz']:.3g}" for d in ordered)
+        names = []
+        for d in ordered:
+            name = namer(d["freq_hz"]) if namer is not None else None
+            if name and name not in names:
+                names.append(name)
+        out.append((g[0]["freq_hz"], g[0]["amplitude"], f"{freqs} Hz" + (f" {'/'.join(names)}" if names else "")))
     return out
 
 
-def _place_labels(ax, labels: list[tuple[float, float, str]]) -> None:
-    """Annotate lines; labels at nearly the same place (log axes) are stacked upward."""
-    placed: list[tuple[float, float]] = []
+def _text_box(ann, renderer):
+    """Display-space box of an annotation's text (without its leader line)."""
+    from matplotlib.text import Text
+
+    ann.update_positions(renderer)
+    return Text.get_window_extent(ann, renderer)
+
+
+def place_labels(ax, labels: list[tuple[float, float, str]], obstacles=(), fontsize: float = 7) -> list:
+    """Annotate lines so that no label overlaps another, an obstacle (legend, title) or leaves the axes.
+
+    Call it once the figure's layout is final (the boxes are measured in display space): each
+    label, in the order given (strongest first), takes the first free place among: above its line
+    (centred, right, left), stacked upward, then below it; a displaced label gets a leader line.  Returns the
+    annotations."""
+    fig = ax.figure
+    renderer = fig.canvas.get_renderer()
+    area = ax.get_window_extent(renderer)
+    taken = [o.get_window_extent(renderer) for o in obstacles if o is not None]
+    anns = []
     for f, a, text in labels:
-        lf, la = math.log10(f), math.log10(max(a, 1e-300))
-        dy = 3
-        for pf, pa in placed:
-            if abs(lf - pf) < 0.12 and abs(la - pa) < 0.35:
-                dy += 10
-        placed.append((lf, la))
-        ax.annotate(text, (f, a), fontsize=7, textcoords="offset points", xytext=(3, dy),
-                    arrowprops={"arrowstyle": "-", "lw": 0.4} if dy > 3 else None)
+        ann = ax.annotate(text, (f, a), fontsize=fontsize, textcoords="offset points", xytext=(3, 3),
+                          arrowprops={"arrowstyle": "-", "lw": 0.5, "color": "0.35"})
+        h = _text_box(ann, renderer).height * 72.0 / fig.dpi + 1.0  # points
+        spots = [(dx, 3.0 + k * h) for k in range(7) for dx in (0.0, 3.0, -3.0)] \
+            + [(dx, -3.0 - k * h) for k in range(1, 5) for dx in (3.0, -3.0)]
+        chosen = None
+        for dx, dy in spots:
+            ann.xyann = (dx, dy)
+            ann.set_horizontalalignment("center" if dx == 0 else "left" if dx > 0 else "right")
+            ann.set_verticalalignment("bottom" if dy > 0 else "top")
+            box = _text_box(ann, renderer)
+            inside = box.x0 >= area.x0 and box.x1 <= area.x1 and box.y0 >= area.y0 and box.y1 <= area.y1
+            if inside and not any(box.overlaps(t) for t in taken):
+                chosen = (dx, dy, box)
+                break
+        if chosen is None:  # no free place: the first one (an overlap rather than a lost label)
+            dx, dy = spots[0]
+            ann.xyann = (dx, dy)
+            ann.set_horizontalalignment("center")
+            ann.set_verticalalignment("bottom")
+            chosen = (dx, dy, _text_box(ann, renderer))
+        ann.arrow_patch.set_visible((chosen[0], chosen[1]) != spots[0])
+        taken.append(chosen[2])
+        anns.append(ann)
+    return anns
+
+
+def fit_layout(fig) -> None:
+    """``tight_layout``, twice: legends anchored beside or above an axes move with it, and one
+    pass does not settle them.  :func:`save_figure` then keeps whatever still reaches past an edge."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "not able to make room": save_figure keeps it all
+        fig.tight_layout()
+        fig.tight_layout()
+
+
+def save_figure(plt, fig, path: Path, layout: bool = True) -> Path:
+    """Write ``fig`` as a PNG (110 dpi) that holds everything it draws: tick labels, legends and
+    titles past the figure's edges widen the image instead of being clipped
+    (``bbox_inches="tight"``); ``layout``: :func:`fit_layout` first (not for a figure whose labels
+    were placed on its final layout)."""
+    if layout:
+        fit_layout(fig)
+    fig.savefig(path, dpi=110, bbox_inches="tight", pad_inches=0.1)
+    plt.close(fig)
+    return path
 
 
 def _envelope(time: np.ndarray, x: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -109,32 +177,15 @@ def _time_figure(plt, name: str, unit: str, time: np.ndarray, x: np.ndarray, res
     return fig
 
 
-def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_dir: Path,
-                 requirement: Requirement | None = None, title: str = "", f_max: float | None = None,
-                 bands=None) -> list[Path]:
-    """Write ``NAME_time.png``, ``NAME_spectrum.png`` and ``NAME_psd.png`` of one load channel.
-
-    Parameters
-    ----------
-    name : channel (``Tz``, ``Fx``, ...).
-    time, x : the analysed window (s; channel unit).
-    result : this channel's analysis (``analyze_channel``), with its ``_spectra``.
-    out_dir : folder of the PNGs.
-    requirement : mask drawn on the spectrum.
-    f_max : upper end of the frequency axes (Hz); default: the analysis range
-        (:func:`analysis_f_max` of the requirement and ``bands``).
-    """
-    plt = pyplot()
+def spectrum_figure(plt, name: str, result: dict, requirement: Requirement | None = None, title: str = "",
+                    f_max: float | None = None, bands=None, namer: Callable[[float], str | None] | None = None,
+                    zero: bool = False):
+    """The flat-top amplitude spectrum of one channel with its requirement mask and its strongest
+    lines labelled (frequency, drive order from ``namer``); ``zero``: the channel is identically
+    zero.  The layout is final: save the figure as it is."""
     unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
-    f_a, a, f_p, p = result["_spectra"]
-    fs = 2.0 * float(f_a[-1])
-    f_max = f_max or analysis_f_max(requirement, bands, fs)
-    zero = not np.any(x)
-    files = []
-
-    fig = _time_figure(plt, name, unit, np.asarray(time), np.asarray(x), result, title)
-    files.append(_save(plt, fig, out_dir / f"{name}_time.png"))
-
+    f_a, a = result["_spectra"][0], result["_spectra"][1]
+    f_max = f_max or analysis_f_max(requirement, bands, 2.0 * float(f_a[-1]))
     fig, ax = plt.subplots(figsize=(8, 4.4))
     sel = (f_a > 0) & (f_a <= f_max)
     if zero:
@@ -142,7 +193,6 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
         ax.set_xscale("log")
     else:
         ax.loglog(f_a[sel], np.maximum(a[sel], 1e-16), lw=0.7, label="flat-top amplitude")
-        _place_labels(ax, line_labels([ln for ln in result.get("lines", []) if ln["freq_hz"] <= f_max]))
     axis = MASK_AXES.get(name.rsplit(".", 1)[-1])
     if requirement is not None and axis:
         first = True
@@ -154,12 +204,54 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
     ax.set_xlim(f_a[1], f_max)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel(f"{name} amplitude [{unit}]")
-    ax.set_title(f"{title} {name}: FFT line amplitudes (flat-top)".strip(), pad=22)
+    heading = ax.set_title(f"{title} {name}: FFT line amplitudes (flat-top)".strip(), pad=22)
     ax.grid(True, which="both", alpha=0.3)
+    legend = None
     if ax.get_legend_handles_labels()[0]:
         # above the axes, outside the data and the mask
-        ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False)
-    files.append(_save(plt, fig, out_dir / f"{name}_spectrum.png"))
+        legend = ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, frameon=False)
+    fit_layout(fig)
+    if not zero:
+        place_labels(ax, line_labels([ln for ln in result.get("lines", []) if ln["freq_hz"] <= f_max],
+                                     namer=namer), obstacles=(legend, heading))
+    return fig
+
+
+def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_dir: Path,
+                 requirement: Requirement | None = None, title: str = "", f_max: float | None = None,
+                 bands=None, namer: Callable[[float], str | None] | None = None,
+                 on_figure: Callable[[Path], None] | None = None) -> list[Path]:
+    """Write ``NAME_time.png``, ``NAME_spectrum.png`` and ``NAME_psd.png`` of one load channel.
+
+    Parameters
+    ----------
+    name : channel (``Tz``, ``Fx``, ...).
+    time, x : the analysed window (s; channel unit).
+    result : this channel's analysis (``analyze_channel``), with its ``_spectra``.
+    out_dir : folder of the PNGs.
+    requirement : mask drawn on the spectrum.
+    f_max : upper end of the frequency axes (Hz); default: the analysis range
+        (:func:`analysis_f_max` of the requirement and ``bands``).
+    namer : ``f (Hz) -> drive order name or None`` for the spectrum's line labels
+        (:func:`cosim.analysis.drive_orders.order_namer`).
+    on_figure : called with each PNG's path once it is written (progress).
+    """
+    plt = pyplot()
+    unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
+    f_a, a, f_p, p = result["_spectra"]
+    fs = 2.0 * float(f_a[-1])
+    f_max = f_max or analysis_f_max(requirement, bands, fs)
+    zero = not np.any(x)
+    files = []
+
+    def save(fig, path: Path, layout: bool = True) -> None:
+        files.append(save_figure(plt, fig, path, layout))
+        if on_figure is not None:
+            on_figure(path)
+
+    save(_time_figure(plt, name, unit, np.asarray(time), np.asarray(x), result, title), out_dir / f"{name}_time.png")
+    save(spectrum_figure(plt, name, result, requirement, title, f_max, bands, namer, zero),
+         out_dir / f"{name}_spectrum.png", layout=False)
 
     from cosim.analysis.spectra import cumulative_rms
 
@@ -183,12 +275,5 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
     ax2.set_ylabel(f"cumulative RMS [{unit}]")
     ax.set_title(f"{title} {name}: PSD and cumulative RMS".strip(), pad=22)
     ax.grid(True, which="both", alpha=0.3)
-    files.append(_save(plt, fig, out_dir / f"{name}_psd.png"))
+    save(fig, out_dir / f"{name}_psd.png")
     return files
-
-
-def _save(plt, fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

@@ -61,7 +61,12 @@ def load_channels_of(columns: list[str], data: np.ndarray, wanted: list[str] | N
 def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: Path, bands=DEFAULT_BANDS,
                    requirement=None, settle_time: float = 0.0, figures: bool = True, title: str = "",
                    name: str = "analysis.json", extra: dict | None = None,
-                   not_evaluated: str | None = None) -> dict:
+                   not_evaluated: str | None = None, drive=None, on_figure=None) -> dict:
+    """Analyse the load ``channels`` and write ``name`` (JSON) and, with ``figures``, the PNGs.
+
+    ``drive``: the run's :class:`cosim.analysis.drive_orders.DriveFrequencies`, whose orders label the
+    spectra's lines (None: frequencies only); ``on_figure``: called with each PNG's path once written.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if not channels:
@@ -69,12 +74,13 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
     time, channels = uniform_channels(time, channels)  # variable step (ECCO): resample
     res = analyze(time, channels, bands, requirement, settle_time, not_evaluated)
     if figures:
+        from cosim.analysis.drive_orders import order_namer
         from cosim.analysis.plots import plot_channel
 
         sel = time >= time[0] + settle_time
         for ch, r in channel_results(res).items():
             plot_channel(ch, time[sel], np.asarray(channels[ch])[sel], r, out_dir, requirement, title,
-                         bands=bands)
+                         bands=bands, namer=order_namer(drive, r["frequency_resolution_hz"]), on_figure=on_figure)
     clean = strip_spectra(res)
     # stationarity of the analysed window (cosim.analysis.ringing): in report.json and on the console
     rings = ringing(time, channels, bands, res["meta"]["settle_time_s"])

@@ -19,9 +19,10 @@ import copy
 import json
 from pathlib import Path
 
+from cosim.analysis.drive_orders import DriveFrequencies
 from cosim.analysis.records import read_record
-from cosim.correlation.effects import BearingGeometry, DriveFrequencies
-from cosim.correlation.loop import Correlator, Settings
+from cosim.correlation.effects import BearingGeometry
+from cosim.correlation.loop import Correlator, Progress, Settings
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
 from cosim.correlation.outputs import plot_correlation, write_markdown, write_scenario
 from cosim.correlation.report import build, errors
@@ -30,10 +31,12 @@ from cosim.correlation.spectral import complex_lines, detection_threshold
 
 def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path | None = None,
               fmu_dir: str | Path | None = None, settings: Settings | None = None, figures: bool = True,
-              echo=None) -> dict:
+              echo=None, progress=None) -> dict:
     """Run the whole procedure and write the report, scenario and figures into ``out_dir``.
 
-    ``echo``: a callable that receives each step of the loop as it happens (progress).
+    ``echo``: a callable that receives each step of the loop as it happens (a line of text);
+    ``progress``: a callable given a :class:`cosim.correlation.loop.Progress` when each phase and
+    round is done (run count, elapsed time, best dBIC so far).
     Returns the report (the content of ``correlation_report.json``).
     """
     rec = read_record(record_path, require_sidecar=True)
@@ -41,6 +44,7 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
     out.mkdir(parents=True, exist_ok=True)
     cor = Correlator(rec, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
     cor.echo = echo
+    cor.progress = progress
     try:
         cor.run()
         rep = build(cor)
@@ -79,6 +83,6 @@ def evaluate_scenario(record_path: str | Path, scenario: str | Path, fmu_dir: st
     return out
 
 
-__all__ = ["BearingGeometry", "CONFIGURATIONS", "Correlator", "DriveFrequencies", "OperatingPoint", "SCENARIO_DIR",
-           "Settings", "complex_lines", "correlate", "detection_threshold", "evaluate_scenario", "operating_overrides",
-           "unit_roles", "write_scenario"]
+__all__ = ["BearingGeometry", "CONFIGURATIONS", "Correlator", "DriveFrequencies", "OperatingPoint", "Progress",
+           "SCENARIO_DIR", "Settings", "complex_lines", "correlate", "detection_threshold", "evaluate_scenario",
+           "operating_overrides", "unit_roles", "write_scenario"]

@@ -17,7 +17,8 @@ The loop (:mod:`cosim.correlation.loop`) holds no branch on an effect's name: ad
 one class here (or in :mod:`cosim.correlation.broadband`) registered in :func:`catalogue`.
 
 Drive frequencies of an operating point (full-step rate ``f_s``): electrical ``f_e = f_s / 4``,
-microstep ``f_mu = mu f_s``, wave generator (rotor) ``f_wg = f_s / (4 Nr)``, output ``f_wg / N``.
+microstep ``f_mu = mu f_s``, wave generator (rotor) ``f_wg = f_s / (4 Nr)``, output ``f_wg / N``
+(:class:`cosim.analysis.drive_orders.DriveFrequencies`, shared with the figures of ``cosim run``).
 """
 
 from __future__ import annotations
@@ -32,64 +33,6 @@ from cosim.correlation.fit import complex_lstsq, interval, polar_std
 
 if TYPE_CHECKING:  # the loop is the context every effect is given
     from cosim.correlation.loop import Correlator, Evaluation
-
-
-@dataclass(frozen=True)
-class DriveFrequencies:
-    """Drive frequencies (Hz) of an operating point."""
-
-    step_rate: float
-    microsteps: int
-    rotor_teeth: int = 50
-    ratio: int = 160
-
-    @property
-    def f_s(self) -> float:
-        return abs(self.step_rate)
-
-    @property
-    def f_e(self) -> float:
-        return self.f_s / 4.0
-
-    @property
-    def f_mu(self) -> float:
-        return self.f_s * self.microsteps
-
-    @property
-    def f_wg(self) -> float:
-        return self.f_s / (4.0 * self.rotor_teeth)
-
-    @property
-    def f_out(self) -> float:
-        return self.f_wg / self.ratio
-
-    def named(self) -> dict[str, float]:
-        return {"f_e": self.f_e, "f_s": self.f_s, "f_mu": self.f_mu, "f_wg": self.f_wg, "f_out": self.f_out}
-
-    def order_of(self, f: float, tol_hz: float, max_harmonic: int = 40) -> str | None:
-        """``f`` as an order of a drive frequency (``"3 f_e"``, ``"4 f_e + 1 f_wg"``, ``"2 f_wg"``),
-        or None (a fixed frequency).  Electrical orders are tried first (most lines are there)."""
-        best = None
-        for name in ("f_e", "f_mu", "f_wg"):
-            base = getattr(self, name)
-            if base <= 0:
-                continue
-            n = round(f / base)
-            if 1 <= n <= max_harmonic * (4 if name == "f_wg" else 1) and abs(f - n * base) <= tol_hz:
-                err = abs(f - n * base)
-                if best is None or err < best[0]:
-                    best = (err, f"{n} {name}")
-                if name != "f_wg":
-                    break
-        if best is not None:
-            return best[1]
-        if self.f_wg > 0:  # sidebands of electrical harmonics with the wave-generator rotation
-            for n in range(1, max_harmonic + 1):
-                for m in (1, 2):
-                    for sgn in (1, -1):
-                        if abs(f - (n * self.f_e + sgn * m * self.f_wg)) <= tol_hz:
-                            return f"{n} f_e {'+' if sgn > 0 else '-'} {m} f_wg"
-        return None
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,9 @@ from scipy import signal
 
 import cosim.correlation.criteria as criteria
 import cosim.correlation.falsify as falsify
+from cosim.analysis.drive_orders import DriveFrequencies
 from cosim.analysis.records import Record
-from cosim.correlation.effects import BearingGeometry, DriveFrequencies, Effect, Fit, Proposal, catalogue
+from cosim.correlation.effects import BearingGeometry, Effect, Fit, Proposal, catalogue
 from cosim.correlation.fit import transfer_error
 from cosim.correlation.identify import HardwareIdentification, Identification
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
@@ -83,6 +84,36 @@ class Settings:
     max_verified: int = 6
     bearing: BearingGeometry = field(default_factory=BearingGeometry)
     identify: bool = True
+
+
+@dataclass(frozen=True)
+class Progress:
+    """A phase of the loop is done (what :attr:`Correlator.progress` is given).
+
+    Attributes
+    ----------
+    phase : ``"baseline"``, ``"identification"``, ``"transfer error"`` or ``"round N"``.
+    runs : model runs so far.
+    elapsed_s : s since the loop was set up.
+    best_dbic : most negative verified dBIC of a change kept so far (hardware identification or
+        effect), None while nothing was kept.
+    best_label : what gave ``best_dbic``.
+    detail : what the phase did, one line.
+    """
+
+    phase: str
+    runs: int
+    elapsed_s: float
+    best_dbic: float | None
+    best_label: str | None
+    detail: str
+
+    def line(self) -> str:
+        """``correlate: round 2 done, 37 model runs, 51 s; best dBIC so far -45.1 (label): detail``."""
+        best = (f"best dBIC so far {self.best_dbic:+.1f} ({self.best_label})" if self.best_dbic is not None
+                else "nothing kept yet")
+        return (f"correlate: {self.phase} done, {self.runs} model runs, {self.elapsed_s:.0f} s; {best}"
+                + (f": {self.detail}" if self.detail else ""))
 
 
 @dataclass
@@ -149,6 +180,7 @@ class Correlator:
         self.notes: list[str] = []
         self.log: list[str] = []
         self.echo = None  # callable(str): progress lines as the loop goes (the command line prints them)
+        self.progress = None  # callable(Progress): one call per phase and round (the command line prints them)
         self._t0 = time.perf_counter()
 
     # --- parameters -----------------------------------------------------------------------
@@ -213,6 +245,18 @@ class Correlator:
         self.log.append(text)
         if self.echo is not None:
             self.echo(f"[{time.perf_counter() - self._t0:6.0f} s, {self.runner.runs:3d} runs] {text}")
+
+    def best_change(self) -> tuple[float | None, str | None]:
+        """The most negative verified dBIC of what was kept so far and what it was."""
+        kept = [(i.delta_bic, "hardware identification") for i in self.identified]
+        kept += [(a.delta_bic, a.proposal.effect.label()) for a in self.accepted]
+        return min(kept, key=lambda k: k[0]) if kept else (None, None)
+
+    def phase_done(self, phase: str, detail: str = "") -> None:
+        """Tell :attr:`progress` that ``phase`` is done (run count, elapsed time, best dBIC so far)."""
+        if self.progress is not None:
+            best, label = self.best_change()
+            self.progress(Progress(phase, self.runner.runs, time.perf_counter() - self._t0, best, label, detail))
 
     def output_body_resonance(self, ev: Evaluation) -> float | None:
         """Hz: ``sqrt(K / J_o) / 2 pi`` from the Harmonic Drive's stiffness, output inertia and load (a hump
@@ -354,12 +398,15 @@ class Correlator:
         self.baseline = cur
         self.say(f"baseline model aligned with delay {self.delay * 1e3:.3f} ms; fit window "
                         f"{self.fit_n / self.fs:.2f} s, held out {(len(self.t_full) - self.fit_n) / self.fs:.2f} s")
+        self.phase_done("baseline", f"delay {self.delay * 1e3:.3f} ms")
         if s.identify:
             # the transfer from every effect to Tz depends on these: identify them before any effect is fitted
             cur, ident = HardwareIdentification().run(self, cur)
             if ident is not None:
                 self.identified.append(ident)
                 self.delay = cur.delay
+            self.phase_done("identification", f"{len(ident.after)} parameter(s) corrected" if ident is not None
+                            else "no parameter corrected")
         # the model's gain error on the strong lines it does predict (not the residual lines it misses)
         missing = [r["freq_hz"] for r in self.residual_lines(cur)]
         strong = [f for f in self.strong_lines(count=16) if all(abs(f - g) > self.tol_hz for g in missing)]
@@ -367,6 +414,7 @@ class Correlator:
                                            self.line_floor(strong))
         self.say(f"transfer-path error from the {len(strong)} strong lines the model predicts: "
                         f"{100 * self.transfer_eps:.1f} %")
+        self.phase_done("transfer error", f"{100 * self.transfer_eps:.1f} % from {len(strong)} lines")
         k_total = 0
         self.initial_residual = None
         for rnd in range(1, s.max_rounds + 1):
@@ -387,7 +435,11 @@ class Correlator:
                 accepted = self._verify(rnd, prop, fit, cur, lines, r_cur, k_total)
                 if accepted is not None:
                     break
+            best_pred = f"best predicted dBIC {options[0][0]:+.1f} ({options[0][1].effect.label()})" if options \
+                else "no candidate matches the residual"
+            summary = f"{len(options)} candidate(s), {best_pred}"
             if accepted is None:
+                self.phase_done(f"round {rnd}", f"{summary}; nothing kept")
                 if options and options[0][0] > -s.bic_threshold:
                     self.say(f"round {rnd}: no candidate pays for its parameters (best predicted dBIC "
                                     f"{options[0][0]:+.1f} > -{s.bic_threshold})")
@@ -407,6 +459,7 @@ class Correlator:
                 if ident is not None:
                     self.identified.append(ident)
                     self.delay = cur.delay
+            self.phase_done(f"round {rnd}", f"{summary}; kept {acc.proposal.effect.label()}")
         self.final = cur
         return cur
 

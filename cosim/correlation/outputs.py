@@ -136,12 +136,38 @@ def write_markdown(rep: dict, path: Path) -> None:
     Path(path).write_text("\n".join(md))
 
 
+def residual_figure(plt, f: np.ndarray, residual: np.ndarray, threshold: np.ndarray, lines: list[dict], channel: str,
+                    unit: str):
+    """The residual ``|measured - model|`` before correlation with the detection threshold and the
+    detected lines (``{freq_hz, amplitude, order}``), each labelled with its frequency and drive order
+    in mathtext (``$2f_e$``, ``$f_s$``); labels never overlap (:func:`cosim.analysis.plots.place_labels`)."""
+    from cosim.analysis.drive_orders import order_mathtext
+    from cosim.analysis.plots import fit_layout, line_labels, place_labels
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    ax.loglog(f, residual + 1e-16, lw=0.6, label="|measured - model| (before)")
+    ax.loglog(f, threshold, "k--", lw=0.8, label="detection threshold")
+    shown = lines[:15]
+    if shown:
+        ax.plot([r["freq_hz"] for r in shown], [r["amplitude"] for r in shown], "rv", ms=4, ls="none",
+                label="detected residual line (label: frequency, drive order)")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(f"{channel} residual amplitude [{unit}]")
+    heading = ax.set_title("Residual lines detected before correlation", pad=22)
+    ax.grid(True, which="both", alpha=0.3)
+    legend = ax.legend(fontsize=8, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, frameon=False)
+    fit_layout(fig)
+    order = {r["freq_hz"]: r.get("order") for r in shown}
+    place_labels(ax, line_labels(shown, n=len(shown),
+                                 namer=lambda fr: order_mathtext(order[fr]) if order.get(fr) else None),
+                 obstacles=(legend, heading))
+    return fig
+
+
 def plot_correlation(cor: Correlator, rep: dict, out: Path) -> list[Path]:
-    import matplotlib
+    from cosim.analysis.plots import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     meas = cor.meas_full
     ch = cor.primary
     unit = "N" if ch.startswith("F") else "N.m"
@@ -159,30 +185,10 @@ def plot_correlation(cor: Correlator, rep: dict, out: Path) -> list[Path]:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     axes[1].set_xlabel("frequency [Hz]")
-    fig.tight_layout()
-    p = out / "spectra_before_after.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    files.append(p)
+    files.append(save_figure(plt, fig, out / "spectra_before_after.png"))
 
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    resid = np.abs(a - b)
-    ax.loglog(f[sel], resid[sel] + 1e-16, lw=0.6, label="|measured - model| (before)")
-    fl = cor.win['full'].fl
     thr = 10 ** (rep["detection"]["threshold_db_over_median_floor"] / 20)
-    ax.loglog(f[sel], fl[sel] * thr, "k--", lw=0.8, label="detection threshold")
-    for r in rep["detection"]["initial_residual_lines"][:15]:
-        ax.annotate(r["order"] or "fixed", (r["freq_hz"], r["amplitude"]), fontsize=7, rotation=45,
-                    textcoords="offset points", xytext=(2, 4))
-        ax.plot([r["freq_hz"]], [r["amplitude"]], "rv", ms=4)
-    ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel(f"{ch} residual amplitude [{unit}]")
-    ax.set_title("Residual lines detected before correlation, labelled with their drive order")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    p = out / "residual_lines.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    files.append(p)
+    fig = residual_figure(plt, f[sel], np.abs(a - b)[sel], cor.win["full"].fl[sel] * thr,
+                          rep["detection"]["initial_residual_lines"], ch, unit)
+    files.append(save_figure(plt, fig, out / "residual_lines.png", layout=False))
     return files

@@ -248,6 +248,7 @@ def _sweep(plan: DoePlan, out: Path, design_path: Path, t0: float, opts: DoeOpti
             {"run": r["run"], "error": r.get("error")} for r in rows if r["status"] != "ok"],
         "ran_now": len(ran), "skipped": len(skipped), "wall_time_s": wall,
         "executor": executor.description, "interrupted": interrupted,
+        "sensitivity": {k: sens[k] for k in ("status", "reason", "runs", "runs_planned", "main_effects")},
         "figures": [str(p.relative_to(out)) for p in figs]})
     return DoeOutcome(out, len(plan.runs), sorted(ran), skipped, n_ok, n_failed, wall, summary, sens, figs,
                       interrupted)
