@@ -20,7 +20,11 @@ Python floats, which is what pythonfmu hands a unit through fmi2SetReal/fmi2GetR
 composite reproduces ``cosim run`` of the same scenario to the last bit (tested at 1e-9).
 
 The host's communication step must be a whole multiple of the scenario's macro step ``h``; the
-composite takes that many internal macro steps per doStep.
+composite takes that many internal macro steps per doStep.  Its ``DefaultExperiment`` is the
+scenario's start, stop and macro step; its ``description`` says which output interval resolves the
+scenario's analysis range and why (:func:`output_interval_note`).  The archive declares the
+platforms of its ``binaries/`` folders only, each checked to hold a library of that platform's
+format that exports every FMI 2.0 co-simulation function (:func:`checked_platforms`).
 
 Step-rate command semantics: a change takes effect at the next controller sample of the SADE.
 The SADE computes its electrical angle from absolute time (``theta = pi/2 (s0 + f t)``), so the
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import sys
 import tempfile
 import uuid
@@ -50,6 +55,106 @@ FIXED_DATE = "2026-01-01T00:00:00Z"
 # the composite's slave, copied into the FMU; never imported here: the pythonfmu FMUs this process
 # runs bring their own copy of pythonfmu and all share sys.modules (build_pythonfmu)
 SLAVE_SOURCE = Path(__file__).with_name("composite_slave.py")
+
+# every function an FMI 2.0 co-simulation library exports (fmi2Functions.h)
+FMI2_CS_FUNCTIONS = (
+    "fmi2GetTypesPlatform", "fmi2GetVersion", "fmi2SetDebugLogging", "fmi2Instantiate", "fmi2FreeInstance",
+    "fmi2SetupExperiment", "fmi2EnterInitializationMode", "fmi2ExitInitializationMode", "fmi2Terminate",
+    "fmi2Reset", "fmi2GetReal", "fmi2GetInteger", "fmi2GetBoolean", "fmi2GetString", "fmi2SetReal",
+    "fmi2SetInteger", "fmi2SetBoolean", "fmi2SetString", "fmi2GetFMUstate", "fmi2SetFMUstate",
+    "fmi2FreeFMUstate", "fmi2SerializedFMUstateSize", "fmi2SerializeFMUstate", "fmi2DeSerializeFMUstate",
+    "fmi2GetDirectionalDerivative", "fmi2SetRealInputDerivatives", "fmi2GetRealOutputDerivatives",
+    "fmi2DoStep", "fmi2CancelStep", "fmi2GetStatus", "fmi2GetRealStatus", "fmi2GetIntegerStatus",
+    "fmi2GetBooleanStatus", "fmi2GetStringStatus")
+
+
+def _elf_x86_64(data: bytes) -> bool:
+    return data[:4] == b"\x7fELF" and data[4:5] == b"\x02" and int.from_bytes(data[18:20], "little") == 62
+
+
+def _pe_amd64(data: bytes) -> bool:
+    if data[:2] != b"MZ" or len(data) < 64:
+        return False
+    pe = int.from_bytes(data[0x3C:0x40], "little")
+    return data[pe:pe + 4] == b"PE\0\0" and int.from_bytes(data[pe + 4:pe + 6], "little") == 0x8664
+
+
+def _macho_64(data: bytes) -> bool:
+    return data[:4] == b"\xcf\xfa\xed\xfe"
+
+
+# binaries/<platform>/<model identifier><extension>: (extension, executable format check)
+PLATFORMS = {"linux64": (".so", _elf_x86_64), "win64": (".dll", _pe_amd64), "darwin64": (".dylib", _macho_64)}
+
+
+def checked_platforms(entries: dict[str, bytes], model_identifier: str) -> tuple[dict[str, bytes], list[str], dict]:
+    """Keep the ``binaries/<platform>/`` folders that really hold the FMU's library.
+
+    A folder stays when ``<model identifier><ext>`` is there, is an executable of that platform
+    (ELF x86-64, PE32+ AMD64, Mach-O 64) and names every FMI 2.0 co-simulation function.  Returns the
+    entries without the other folders, the platforms kept and ``{platform: why it was dropped}``.
+    """
+    folders = sorted({n.split("/")[1] for n in entries if n.startswith("binaries/") and n.count("/") >= 2})
+    kept, dropped = [], {}
+    for plat in folders:
+        ext, is_format = PLATFORMS.get(plat, (None, None))
+        data = entries.get(f"binaries/{plat}/{model_identifier}{ext}") if ext else None
+        if ext is None:
+            dropped[plat] = "a platform this export does not know"
+        elif data is None:
+            dropped[plat] = f"no {model_identifier}{ext}"
+        elif not is_format(data):
+            dropped[plat] = f"{model_identifier}{ext} is not a {plat} library"
+        else:
+            missing = [f for f in FMI2_CS_FUNCTIONS if f.encode() + b"\0" not in data]
+            if missing:
+                dropped[plat] = f"{model_identifier}{ext} does not export {', '.join(missing[:3])}"
+            else:
+                kept.append(plat)
+    out = {n: v for n, v in entries.items()
+           if not (n.startswith("binaries/") and n.count("/") >= 2 and n.split("/")[1] in dropped)}
+    return out, kept, dropped
+
+
+def output_interval_note(sc: Scenario) -> str:
+    """The output interval that resolves the scenario's analysis range, and why (the composite's
+    ``description``): ``dt <= 1 / (2 f_max)`` (Nyquist of point samples, no anti-alias filter), the
+    micro-step line and its harmonics in that range, where content above ``1 / (2 dt)`` folds, and
+    fmpy's rule for a missing ``output_interval``."""
+    from cosim.analysis.drive_orders import scenario_drive
+    from cosim.analysis.plots import analysis_f_max
+    from cosim.analysis.report import analysis_settings
+
+    h = float(sc.experiment.step)
+    try:
+        bands, requirement, _, _ = analysis_settings(sc.analysis, sc.path.parent)
+    except InputError:
+        bands, requirement = None, None
+    f_max = analysis_f_max(requirement, bands, 1.0 / h)
+    dt = 1.0 / (2.0 * f_max)
+    text = (f"Output interval: at most {dt * 1e3:.3g} ms resolves [0:{f_max:g}] Hz, the scenario's analysis range "
+            f"(Nyquist: a point sample every dt shows lines up to 1/(2 dt)).")
+    drive = scenario_drive(sc)
+    if drive is not None and drive.f_mu > 0:
+        f_mu = drive.f_mu
+        n_in = int(f_max // f_mu)
+        if n_in >= 1:
+            up = f" and its harmonics up to {n_in} f_mu = {n_in * f_mu:.4g} Hz" if n_in > 1 else ""
+            text += (f" The micro-step line f_mu = {drive.microsteps} x {drive.f_s:.4g} full steps/s = {f_mu:.4g} "
+                     f"Hz{up} then appear at their own frequencies.")
+            nxt = (n_in + 1) * f_mu
+            text += (f" The loads are point samples without an anti-alias filter: content above 1/(2 dt) folds "
+                     f"into the band (at {dt * 1e3:.3g} ms, {n_in + 1} f_mu = {nxt:.4g} Hz appears at "
+                     f"{abs(nxt - round(nxt * dt) / dt):.4g} Hz).")
+        else:
+            text += (f" The micro-step line f_mu = {f_mu:.4g} Hz is above that range: at an interval dt it appears at "
+                     f"|f_mu - k/dt|; dt <= {1e3 / (f_mu + f_max):.3g} ms keeps it above {f_max:g} Hz.")
+    k = max(0, math.floor(math.log2(dt / h) + 1e-9)) if dt >= h else 0
+    text += (f" stepSize is the macro step {h * 1e3:.3g} ms (lines up to {0.5 / h:.4g} Hz). fmpy's simulate_fmu "
+             f"without output_interval takes stepSize, doubled until at most 1000 samples: it stays within "
+             f"{dt * 1e3:.3g} ms for runs up to {1000 * h * 2 ** k:.4g} s; give output_interval for longer ones.")
+    return text
+
 
 def _pythonfmu_sources(fmu: Path) -> tuple[str, dict[str, bytes], object]:
     """(unit module name, {file name: code} of its resources/*.py, model description)."""
@@ -139,7 +244,8 @@ def composite_config(sc: Scenario) -> tuple[dict, dict[str, bytes]]:
     lu = system.units[loads[0]]
     sade_params = sc.units[sade_name].parameters
     config = {
-        "description": f"SADA assembly of scenario {sc.path.name} ({sc.raw.get('title', '')})".strip(),
+        "description": f"SADA assembly of scenario {sc.path.name} ({sc.raw.get('title', '')}). "
+                       + output_interval_note(sc),
         "experiment": {"start": exp.start, "stop": exp.stop, "step": exp.step, "algorithm": exp.algorithm,
                        "extrapolation": exp.extrapolation},
         "units": units_cfg, "topo": system.topo_order, "schedule": master.algorithm.schedule.to_config(),
@@ -280,6 +386,15 @@ def export_fmu(sc: Scenario, out: str | Path, shim: bool = True) -> Path:
             import warnings
 
             warnings.warn(f"{out.name}: built without the libpython shim ({exc})", stacklevel=2)
+    ident = ET.fromstring(entries["modelDescription.xml"]).find("CoSimulation").get("modelIdentifier")
+    entries, platforms, dropped = checked_platforms(entries, ident)
+    if dropped:
+        import warnings
+
+        warnings.warn(f"{out.name}: platforms left out: " + "; ".join(f"{p}: {why}" for p, why in dropped.items()),
+                      stacklevel=2)
+    if not platforms:
+        raise CosimError(f"export-fmu: {out.name} would hold no usable binary ({dropped})")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(write_entries(entries))
     problems = validate_fmu(str(out))
