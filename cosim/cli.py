@@ -1,4 +1,4 @@
-"""Command line: ``cosim run | analyze | correlate | doe | export-ssp | export-fmu`` (docs/architecture.md
+"""Command line: ``cosim run | analyze | correlate | predict | doe | export-ssp | export-fmu`` (docs/architecture.md
 section 6): parses the arguments, calls the library and prints; no library module imports it.
 
 Bad input exits with status 2 and one line ``error: ...`` naming the file, line, unit or
@@ -146,6 +146,30 @@ def cmd_correlate(args) -> int:
     return 0
 
 
+def cmd_predict(args) -> int:
+    from cosim.prediction import PredictOptions, predict
+
+    options = PredictOptions(samples=args.samples, workers=args.workers, scheduler=args.scheduler, stop=args.stop,
+                             seed=args.seed, progress=not args.no_progress, figures=not args.no_figures,
+                             fmu_dir=args.fmu_dir, friction_laws=not args.no_friction_laws)
+    pred = predict(args.correlations, args.flight, args.output, options)
+    runs, out = pred["runs"], Path(args.output)
+    print(f"{Path(args.flight).name} with {', '.join(c['record'] for c in pred['correlations'])}: "
+          f"{len(pred['carried'])} value(s) carried, {len(pred['not_carried'])} item(s) not carried; "
+          f"{runs['ok']}/{runs['samples']} samples ok, {pred['wall_time_s']['total_s']:.0f} s wall -> {out}")
+    for c in pred["carried"]:
+        print(f"  + {c['unit']}.{c['parameter']} = {c['value']:.4g} {c['si_unit']} ({'/'.join(c['labels'])})")
+    for ch, e in pred["channels"].items():
+        if e["status"] is None:
+            continue
+        bands = "; ".join(f"[{b['f_lo_hz']:g}:{b['f_hi_hz']:g}] {b['status']}" for b in e["bands"])
+        print(f"  {ch}: {e['status'].upper()} at 95 % (nominal {e['nominal_status']}): {bands}")
+    print(f"  {out / 'prediction.md'}; correlated flight scenario {out / 'flight_scenario.toml'}")
+    for f in runs["failed"]:
+        print(f"error: sample run {f['run']} failed: {f['error']}", file=sys.stderr)
+    return 1 if runs["failed"] else 0
+
+
 def cmd_doe(args) -> int:
     from cosim.doe import DoeOptions, run_doe
 
@@ -270,6 +294,25 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-figures", action="store_true")
     c.add_argument("--no-progress", action="store_true", help="do not print the loop's steps as they happen")
     c.set_defaults(func=cmd_correlate)
+
+    pr = sub.add_parser("predict", help="carry correlated breadboard hardware to a flight scenario, with "
+                        "prediction bands")
+    pr.add_argument("correlations", nargs="+", metavar="CORRELATION_DIR", help="folder(s) written by cosim correlate")
+    pr.add_argument("--flight", required=True, help="flight scenario TOML (scenarios/septa24_flight_*.toml)")
+    pr.add_argument("-o", "--output", required=True, help="output folder")
+    pr.add_argument("--samples", type=int, default=16, help="sample runs of the uncertain factors (default 16: "
+                    "about 3 min on one core)")
+    pr.add_argument("--workers", type=int, default=2, help="local worker processes of the samples (default 2)")
+    pr.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="run the samples on this dask.distributed "
+                    "scheduler (--workers is then ignored)")
+    pr.add_argument("--stop", type=float, help="override experiment.stop (s) of every run")
+    pr.add_argument("--seed", type=int, default=0, help="seed of the Latin hypercube (default 0)")
+    pr.add_argument("--fmu-dir", help="take the flight scenario's FMUs from this folder (same file names)")
+    pr.add_argument("--no-friction-laws", action="store_true",
+                    help="keep the flight scenario's friction laws (do not sample the units' alternatives)")
+    pr.add_argument("--no-progress", action="store_true", help="no progress bars")
+    pr.add_argument("--no-figures", action="store_true", help="no PNG figures")
+    pr.set_defaults(func=cmd_predict)
 
     d = sub.add_parser("doe", help="run a design of experiments (process pool or dask cluster)")
     d.add_argument("doe", help="DoE TOML file (docs/doe.md)")

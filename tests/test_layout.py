@@ -10,7 +10,8 @@ from pathlib import Path
 from conftest import ROOT
 
 PKG = ROOT / "cosim"
-LAYERS = ("fmi", "model", "engine", "analysis", "doe", "correlation", "testbench", "interop", "verification")
+LAYERS = ("fmi", "model", "engine", "analysis", "doe", "correlation", "prediction", "testbench", "interop",
+          "verification")
 MAX_LINES = 620  # "about 600"
 
 
