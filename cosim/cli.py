@@ -141,6 +141,20 @@ def cmd_analyze(args) -> int:
     return 0
 
 
+def cmd_validate(args) -> int:
+    from cosim.correlation.validate import validate
+
+    rep = validate(args.model, args.records, args.output, fmu_dir=args.fmu_dir, baseline=args.baseline,
+                   workers=args.workers, scheduler=args.scheduler,
+                   echo=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)))
+    for ch, j in rep["joint"].items():
+        print(f"{Path(args.model).name} on {j['records']} record(s), {ch}: log-spectral distance "
+              f"{j['log_spectral_distance_db_before']:.2f} -> {j['log_spectral_distance_db_after']:.2f} dB "
+              f"(better on {j['log_spectral_distance_db_improved_on']}), NRMSE {j['nrmse_before']:.3f} -> "
+              f"{j['nrmse_after']:.3f} (better on {j['nrmse_improved_on']}) -> {args.output}")
+    return 0
+
+
 def cmd_correlate(args) -> int:
     import time
 
@@ -325,6 +339,17 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--settle", type=float, default=0.0, help="skip this many seconds at the start")
     a.add_argument("--no-figures", action="store_true")
     a.set_defaults(func=cmd_analyze)
+    v = sub.add_parser("validate", help="errors of a model on records it was not fitted on (no refit)")
+    v.add_argument("model", help="scenario to validate (e.g. a correlation's correlated_scenario.toml)")
+    v.add_argument("records", nargs="+", help="record CSVs with their TOML sidecars")
+    v.add_argument("-o", "--output", required=True, help="output folder (validation_report.json, .md)")
+    v.add_argument("--baseline", help="scenario to compare with (default: the nominal model of each record)")
+    v.add_argument("--fmu-dir", help="take the FMUs from this folder (same file names)")
+    v.add_argument("--workers", type=int, default=2, help="parallel model runs")
+    v.add_argument("--scheduler", help="tcp://HOST:PORT of a dask.distributed scheduler for the model runs")
+    v.add_argument("--no-progress", action="store_true", help="no line per record on stderr")
+    v.set_defaults(func=cmd_validate)
+
     c = sub.add_parser("correlate", help="correlate the model with a measured record")
     c.add_argument("record", help="record CSV with its TOML sidecar")
     c.add_argument("-o", "--output", required=True, help="output folder")

@@ -99,6 +99,9 @@ def steady_run(all_fmus):
     from cosim.engine.master import run_scenario
 
     def run(state: str, stop: float):
+        from cosim.model.scenario import on_step_grid
+
+        stop = on_step_grid(0.0, stop, 1e-4)  # the steps the run takes (the flight scenario's step)
         sc = load_with_fmus(FLIGHT, all_fmus, {**DOE_POINT, "experiment.stop": stop,
                                                 "experiment.initial_state": state, "experiment.progress": False})
         res = run_scenario(sc, record=["hd.shaft_out_w", "solar_array.modal_speed", "loads.Tz"], progress=False)

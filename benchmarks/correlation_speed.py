@@ -1,0 +1,144 @@
+"""What a correlation costs, in model runs: ``cosim correlate`` on a 30 s test-bench record next to
+one ``cosim run`` of the same breadboard for the record's length plus its drive time, in one run.
+
+    python benchmarks/correlation_speed.py [--duration 30] [--workers 2] [--out DIR] [--json FILE]
+
+The record comes from the test bench's hardware emulator (``cosim.testbench.emulate_record``: physics
+independent of the FMUs, hardware off its datasheet, a phase-current offset of 3 % of the peak
+current, sensor noise at the datasheet floor).  Measured, side by side on the same machine and
+load:
+
+- ``run``: ``cosim run scenarios/breadboard.toml`` at the record's operating point for drive time +
+  duration, as a user would (a new process: imports, FMU extraction, the run, results, analysis;
+  ``--no-figures``), and the model run alone in this process (``cosim.pipeline.simulate``, recording
+  Tz only, as the correlation's runs do);
+- ``correlate``: the correlation in this process with ``--workers`` local worker processes, with the
+  model runs and simulated seconds at the end of each phase (baseline, identification, transfer
+  error, each round of candidates, verification; from ``Correlator.progress``).
+
+The figure of merit is the ratio: "a correlation costs N model runs of wall time" (issue:
+correlation in minutes on a laptop).  Absolute times differ threefold between machines of the same
+kind; the ratio, measured in one run, is what to compare (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def make_record(folder: Path, duration: float) -> Path:
+    from cosim.testbench import emulate_record
+    from cosim.testbench.record_io import Facility, TestPoint
+
+    point = TestPoint(mode="microstep", microsteps=16, peak_current=0.4, step_rate=50.0, drive_time=1.5,
+                      duration=duration)
+    return emulate_record(folder / "speed_record", point, hidden={"sade.offset_coil1": 0.012},
+                          off_nominal={"motor.torque_constant": 0.93, "hd.stiffness": 1.08}, facility=Facility())
+
+
+def time_cli_run(record: Path, out: Path) -> tuple[float, float]:
+    """Wall time (s) of ``cosim run`` of the breadboard at the record's operating point, and its stop (s)."""
+    from cosim.analysis.records import read_record
+    from cosim.correlation.operating import OperatingPoint, operating_overrides, unit_roles
+    from cosim.model.scenario import load_scenario, on_step_grid
+
+    op = OperatingPoint.from_record(read_record(record, require_sidecar=True))
+    sc = load_scenario(ROOT / "scenarios" / "breadboard.toml")
+    over = operating_overrides(op, unit_roles(sc))
+    stop = on_step_grid(0.0, op.drive_time + op.duration, sc.experiment.step)
+    cmd = [sys.executable, "-m", "cosim", "run", str(ROOT / "scenarios" / "breadboard.toml"), "-o", str(out),
+           "--stop", repr(stop), "--no-progress", "--no-figures"]
+    for k, v in over.items():
+        cmd += ["--set", f"{k}={v}"]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT)
+    return time.perf_counter() - t0, stop
+
+
+def time_model_run(record: Path) -> float:
+    """Wall time (s) of the model run alone, in this process, recording Tz (a correlation's run)."""
+    from cosim.analysis.records import read_record
+    from cosim.correlation.operating import OperatingPoint, operating_overrides, unit_roles
+    from cosim.model.scenario import apply_overrides, load_scenario, on_step_grid
+    from cosim.pipeline import simulate
+
+    op = OperatingPoint.from_record(read_record(record, require_sidecar=True))
+    sc = load_scenario(ROOT / "scenarios" / "breadboard.toml")
+    roles = unit_roles(sc)
+    apply_overrides(sc, {**operating_overrides(op, roles),
+                         "experiment.stop": on_step_grid(0.0, op.drive_time + op.duration, sc.experiment.step)})
+    t0 = time.perf_counter()
+    res = simulate(sc, record=[f"{roles['loads']}.Tz"], decimation=1, progress=False)
+    assert res.completed, res.error
+    return time.perf_counter() - t0
+
+
+def time_correlation(record: Path, workers: int) -> tuple[float, list[dict], dict]:
+    from cosim.analysis.records import read_record
+    from cosim.correlation.loop import Correlator, Settings
+    from cosim.correlation.report import build
+
+    cor = Correlator(read_record(record, require_sidecar=True), settings=Settings(workers=workers))
+    phases: list[dict] = []
+
+    def progress(p) -> None:
+        phases.append({"phase": p.phase, "runs": p.runs, "elapsed_s": round(p.elapsed_s, 2),
+                       "simulated_s": round(cor.runner.simulated_s, 2)})
+
+    cor.progress = progress
+    t0 = time.perf_counter()
+    try:
+        cor.run()
+        rep = build(cor)
+    finally:
+        cor.runner.close()
+    wall = time.perf_counter() - t0
+    phases.append({"phase": "total (incl. the final full-length runs)", "runs": cor.runner.runs,
+                   "elapsed_s": round(wall, 2), "simulated_s": round(cor.runner.simulated_s, 2)})
+    return wall, phases, rep
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=30.0, help="record length (s)")
+    ap.add_argument("--workers", type=int, default=2, help="local worker processes of the correlation")
+    ap.add_argument("--out", help="folder for the record and the run (default: a temporary folder)")
+    ap.add_argument("--json", help="write the measurements here as JSON")
+    args = ap.parse_args()
+    folder = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="corr_speed_"))
+    folder.mkdir(parents=True, exist_ok=True)
+    record = make_record(folder, args.duration)
+    run_cli, stop = time_cli_run(record, folder / "run")
+    run_model = time_model_run(record)
+    corr, phases, rep = time_correlation(record, args.workers)
+    out = {"record_s": args.duration, "run_stop_s": stop, "workers": args.workers,
+           "cosim_run_wall_s": round(run_cli, 2), "model_run_wall_s": round(run_model, 2),
+           "correlate_wall_s": round(corr, 2), "ratio_to_cosim_run": round(corr / run_cli, 2),
+           "ratio_to_model_run": round(corr / run_model, 2), "phases": phases,
+           "effects_added": [e.get("effect") or e.get("name") for e in rep.get("effects_added", [])]}
+    print(f"record {args.duration:g} s (+ drive {stop - args.duration:.2f} s); correlation with {args.workers} "
+          f"worker(s)")
+    print(f"  cosim run (new process, no figures): {run_cli:7.1f} s")
+    print(f"  model run alone (in process, Tz):    {run_model:7.1f} s")
+    print(f"  cosim correlate:                     {corr:7.1f} s = {corr / run_cli:.1f} cosim runs "
+          f"= {corr / run_model:.1f} model runs")
+    print(f"  {'phase':<42} {'runs':>5} {'elapsed s':>10} {'simulated s':>12}")
+    for p in phases:
+        print(f"  {p['phase']:<42} {p['runs']:>5} {p['elapsed_s']:>10.1f} {p['simulated_s']:>12.1f}")
+    print(f"  effects added: {out['effects_added']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
