@@ -50,6 +50,15 @@ def simulate(scenario, *, record: list[str] | None = None, decimation: int | Non
         master.free()
 
 
+def channel_units(result, channels) -> dict[str, str | None]:
+    """The unit of each analysed channel (``Tz`` or a column name) as the FMU of its column declares it."""
+    out = {}
+    for ch in channels:
+        col = ch if ch in result.columns else next((c for c in result.columns if c.rsplit(".", 1)[-1] == ch), None)
+        out[ch] = result.units.get(col) if col is not None else None
+    return out
+
+
 def pick_channels(columns: list[str], data: np.ndarray, wanted: list[str] | None) -> dict[str, np.ndarray]:
     """The load channels to analyse: the interface loads (``loads.Tz`` -> ``Tz``), or ``wanted``
     (short load names such as ``Tz`` or recorded column names)."""
@@ -108,7 +117,8 @@ def analyse(result, settings: tuple, *, spectra: bool = False) -> Analysis:
     time_, channels = uniform_channels(result.time, channels)  # variable step (ECCO): resample
     # a run not longer than twice its settle time is analysed over its second half and its verdicts
     # are "not evaluated" (cosim.analysis.spectra.analyze); so are those of a run that stopped early
-    full = analyze(time_, channels, bands, requirement, settle, stopped_early(result))
+    full = analyze(time_, channels, bands, requirement, settle, stopped_early(result),
+                   units=channel_units(result, channels))
     kept = None
     if spectra:
         f_max = max(hi for _, hi in bands) if bands else None
@@ -151,24 +161,34 @@ def run_to_folder(scenario, out_dir: Path, *, analysis: bool = True, figures: bo
 
     A run that stopped early (unit failure, Ctrl-C) is written and analysed up to where it stopped,
     so what was recorded can be looked at; a run without load channels or with fewer than 16
-    samples gets a ``report.json`` with its metadata only.
+    samples gets a ``report.json`` with its metadata only.  Both files record what made the run
+    (:func:`cosim.analysis.provenance.provenance`: overrides, settle time, versions, FMU SHA-256).
+
+    Raises
+    ------
+    InputError
+        Before the run: bad analysis settings, an override of a variable a unit's FMU does not
+        have, an output path that cannot be used.
     """
     from cosim.analysis.output_dir import OutputFolder
+    from cosim.analysis.provenance import provenance
     from cosim.analysis.report import analysis_settings, write_analysis
     from cosim.analysis.results import write_results
 
     bands, requirement, settle, wanted = analysis_settings(scenario.analysis, scenario.path.parent)
+    made_of = provenance(scenario)  # reads the overridden units' FMUs: a variable they lack is refused now
     with OutputFolder(out_dir) as staged:  # checked (path, writable, not locked) before the run
         result = simulate(scenario, progress=progress if progress is not None else scenario.experiment.progress,
                           extract=extract)
-        meta = write_results(result, scenario, staged.path)
+        meta = write_results(result, scenario, staged.path, made_of)
         report: dict = {"run": meta}
         if analysis and can_analyse(result):
             channels = pick_channels(result.columns, result.data, wanted)
             # the analysis layer writes report.json and the figures (what analyse computes, plus files)
             report = write_analysis(result.time, channels, staged.path, bands, requirement, settle,
                                     figures=figures, title=scenario.path.stem, name="report.json",
-                                    extra={"run": meta}, not_evaluated=stopped_early(result, scenario.experiment.stop))
+                                    extra={"run": meta}, not_evaluated=stopped_early(result, scenario.experiment.stop),
+                                    units=channel_units(result, channels))
         else:
             (staged.path / "report.json").write_text(json.dumps(report, indent=2))
         staged.commit(result.completed, stopped_early(result, scenario.experiment.stop))

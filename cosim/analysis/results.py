@@ -1,6 +1,11 @@
 """Results on disk: ``results.csv`` (time + recorded variables), ``results.mat`` for
-MATLAB/Simulink users, and ``results.meta.json`` (scenario, FMU GUIDs and versions,
-algorithm, step, completion status, bond energy summary)."""
+MATLAB/Simulink users, and ``results.meta.json`` (scenario, overrides, settle time, versions,
+FMU GUIDs and SHA-256: :mod:`cosim.analysis.provenance`; algorithm, step, completion status,
+bond energy summary).
+
+The CSV header names each column with the unit its FMU declares, ``loads.Tz [N.m]`` (``time [s]``);
+a column whose FMU declares no unit is named alone.  :func:`cosim.analysis.records.split_column`
+reads both this header and the older one without units."""
 
 from __future__ import annotations
 
@@ -9,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
+from cosim.analysis.records import column_label
 from cosim.engine.master import RunResult
 
 
 def write_csv(result: RunResult, path: Path) -> Path:
-    """Write time and every recorded column; full double precision (%.17g)."""
+    """Write time and every recorded column; full double precision (%.17g); units in the header."""
     path = Path(path)
-    header = ",".join(["time"] + result.columns)
+    header = ",".join([column_label("time", "s")] + [column_label(c, result.units.get(c)) for c in result.columns])
     table = np.column_stack([result.time, result.data]) if len(result.time) else np.zeros((0, 1 + len(result.columns)))
     np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.17g")
     return path
@@ -26,21 +32,30 @@ def _mat_name(col: str) -> str:
 
 
 def write_mat(result: RunResult, path: Path, metadata: dict) -> Path:
-    """MATLAB v5 file: ``time``, one variable per column (dots -> ``__``), ``metadata`` as a
-    JSON string, ``columns`` as a cell array of the original names."""
+    """MATLAB v5 file: ``time`` (s), one variable per column (dots -> ``__``), ``metadata`` as a
+    JSON string, ``columns`` as a cell array of the original names and ``units`` as a cell array of
+    their units (``""``: none declared)."""
     from scipy.io import savemat
 
     d = {"time": result.time}
     for i, c in enumerate(result.columns):
         d[_mat_name(c)] = result.data[:, i]
     d["columns"] = np.array(result.columns, dtype=object)
+    d["units"] = np.array([result.units.get(c, "") for c in result.columns], dtype=object)
     d["metadata"] = json.dumps(metadata)
     savemat(path, d, long_field_names=True, do_compression=True)
     return path
 
 
-def run_metadata(result: RunResult, scenario) -> dict:
+def run_metadata(result: RunResult, scenario, provenance: dict | None = None) -> dict:
+    """``results.meta.json``: the run's settings and outcome, and ``provenance`` (what made it:
+    :func:`cosim.analysis.provenance.provenance`, computed here if not given)."""
+    from cosim.analysis.provenance import provenance as made_of
+
+    prov = made_of(scenario) if provenance is None else provenance
     exp = scenario.experiment
+    units = {n: {**u, **{k: v for k, v in prov["fmus"].get(n, {}).items() if k == "sha256"}}
+             for n, u in (result.metadata.get("units") or {}).items()}
     return {
         "scenario": str(scenario.path),
         "algorithm": exp.algorithm,
@@ -59,15 +74,24 @@ def run_metadata(result: RunResult, scenario) -> dict:
         "iterations": result.iterations,
         "wall_time_s": result.wall_time,
         "step_loop": result.metadata.get("step_loop"),  # "native" (cosim.engine.steploop) or "python"
-        "units": result.metadata.get("units"),
+        "units": units,  # per unit: FMU path, GUID, SHA-256, FMI version, model, generation tool
         "bonds": result.bond_summary,
+        "column_units": {c: result.units[c] for c in result.columns if c in result.units},
+        "overrides": prov["overrides"],
+        "derived_parameters": prov["derived_parameters"],
+        "settle_time": prov["settle_time"],
+        "record": prov["record"],
+        "scenario_sha256": prov["scenario_sha256"],
+        "versions": prov["versions"],
+        "units_of_measure": {"step": "s", "start": "s", "stop": "s", "wall_time_s": "s", "time": "s"},
     }
 
 
-def write_results(result: RunResult, scenario, out_dir: Path) -> dict:
+def write_results(result: RunResult, scenario, out_dir: Path, provenance: dict | None = None) -> dict:
+    """Write ``results.csv``, ``results.mat`` and ``results.meta.json`` into ``out_dir``; return the metadata."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    meta = run_metadata(result, scenario)
+    meta = run_metadata(result, scenario, provenance)
     write_csv(result, out_dir / "results.csv")
     write_mat(result, out_dir / "results.mat", meta)
     (out_dir / "results.meta.json").write_text(json.dumps(meta, indent=2))

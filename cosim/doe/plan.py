@@ -37,6 +37,7 @@ class DoePlan:
     analysis: dict  # merged settings: bands, requirement (absolute path), settle_time, channels, metric
     digest: str
     varying: list[str] = field(default_factory=list)  # parameters that change between runs
+    units: dict[str, str] = field(default_factory=dict)  # varying parameter -> unit its FMU declares
 
     @property
     def factor_names(self) -> list[str]:
@@ -55,15 +56,15 @@ def resolved_settings(analysis: dict) -> tuple:
 
 
 def _fmu_variables(path: Path) -> dict | None:
-    """name -> (typed start value or None, causality, type) of an FMU; None if it cannot be read
-    (the hardened reader's error is raised again, with its reason, when a run loads the unit)."""
-    from cosim.fmi.description import read_description
+    """name -> (typed start value or None, causality, type, unit or None) of an FMU; None if it cannot
+    be read (the hardened reader's error is raised again, with its reason, when a run loads the unit)."""
+    from cosim.fmi.description import read_description, variable_unit
 
     try:
         desc = read_description(path)
     except InputError:
         return None
-    return {v.name: (desc.starts.get(v.name), v.causality, v.type) for v in desc.md.modelVariables}
+    return {v.name: (desc.starts.get(v.name), v.causality, v.type, variable_unit(v)) for v in desc.md.modelVariables}
 
 
 def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dict | None = None) -> DoePlan:
@@ -146,6 +147,9 @@ def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dic
     if isinstance(settings.get("requirement"), str):
         settings["requirement"] = str((sc.path.parent / settings["requirement"]).resolve())
     settings.update(spec.analysis)
+    # a --set analysis.KEY of the command line overrides the DoE file's [analysis] too
+    settings.update({k.split(".", 1)[1]: sc.analysis[k.split(".", 1)[1]] for k in (overrides or {})
+                     if k.startswith("analysis.")})
     settings.setdefault("metric", "peak")
     try:
         resolved_settings(settings)
@@ -156,19 +160,28 @@ def plan_doe(path: str | Path, fmu_dir: str | Path | None = None, overrides: dic
         for p in r:
             if p not in varying:
                 varying.append(p)
+    units = {}
+    for p in varying:
+        unit, name = p.split(".", 1)
+        declared = (variables(unit) or {}).get(name) if unit in sc.units else None
+        if declared is not None and declared[3]:
+            units[p] = declared[3]
     digest = hashlib.sha256(json.dumps({
         "runs": runs, "base": {k: repr(v) for k, v in base_over.items()}, "scenario": sc.text,
         "scenario_path": str(sc.path), "analysis": settings, "motorization": spec.motorization,
         "spreads": spreads}, sort_keys=True, default=repr).encode()).hexdigest()
-    return DoePlan(spec, sc, runs, spreads, settings, digest, varying)
+    return DoePlan(spec, sc, runs, spreads, settings, digest, varying, units)
 
 
 def make_tasks(plan: DoePlan, ids: list[int]) -> list[dict]:
     """One task per run: everything a worker needs, files included (the requirement is loaded here,
     the parameter sets are in the scenario), so a remote dask worker needs only the FMUs."""
     resolved = plan.settings()
+    source = plan.scenario.settle_source
+    if "settle_time" in plan.spec.analysis and source != "--set":
+        source = "DoE file [analysis]"
     return [{"run_id": i, "values": plan.runs[i], "scenario": plan.scenario, "analysis": resolved,
-             "motorization": plan.spec.motorization, "spreads": plan.spreads} for i in ids]
+             "settle_source": source, "motorization": plan.spec.motorization, "spreads": plan.spreads} for i in ids]
 
 
 def fmu_files(tasks: list[dict]) -> list[Path]:
@@ -204,6 +217,11 @@ def execute_run(task: dict, env: WorkerEnv | None = None) -> dict:
             for spec in sc.units.values():
                 spec.fmu = env.local(spec.fmu)
         apply_overrides(sc, task["values"])
+        from cosim.analysis.provenance import provenance
+
+        report["provenance"] = provenance(sc)  # what made this run: overrides, settle time, versions, FMU SHA-256
+        report["provenance"]["settle_time"] = {"value": task["analysis"][2], "unit": "s",
+                                               "source": task.get("settle_source", "default")}
         if task.get("motorization") is not None:
             from cosim.analysis.motorization import analyze_scenario
 

@@ -17,6 +17,7 @@ a failed extraction removes it itself.  Every problem is an :class:`InputError` 
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -37,6 +38,18 @@ MAX_NAME_CHARS = 1024
 COMPRESSIONS = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflate", zipfile.ZIP_BZIP2: "bzip2",
                 zipfile.ZIP_LZMA: "lzma"}
 _DTD = re.compile(rb"<!\s*(DOCTYPE|ENTITY)", re.I)
+
+
+def file_sha256(path: str | Path) -> str | None:
+    """SHA-256 (hex) of a file, e.g. an FMU archive (recorded with each result); None if it cannot be read."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return None
+    return h.hexdigest()
 
 
 def check_archive(fmu: Path) -> list[zipfile.ZipInfo]:

@@ -155,8 +155,9 @@ def _convert(value, vtype: str, where: str, file: str):
 
 
 def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
-             extract_dir: str | Path | None = None) -> Scenario:
-    """Read an SSP 1.0 archive into a :class:`Scenario` (FMUs extracted to a private folder)."""
+             extract_dir: str | Path | None = None, given: dict[str, str] | None = None) -> Scenario:
+    """Read an SSP 1.0 archive into a :class:`Scenario` (FMUs extracted to a private folder), then
+    apply ``overrides`` (``given``: their command-line text, for the record; cosim.model.overrides)."""
     from fmpy.ssp.ssd import Component, SignalDictionaryReference, System, read_ssd
 
     path = Path(path).resolve()
@@ -348,9 +349,11 @@ def load_ssp(path: str | Path, overrides: dict[str, object] | None = None,
         raw["units"][n]["ports"] = maps[n]
     ports = {n: unit_ports(n, parse_port_maps(n, maps.get(n, {}), path, lambda *k: None)) for n in units}
     conns = attach_bonds([classify(c, ports) for c in conns], ports, list(bonds_doc.get("bonds") or []), file)
-    sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, "", ports)
+    sc = Scenario(path, exp, units, conns, record, decimation, dict(analysis), raw, "", ports)
+    if "settle_time" in analysis:
+        sc.settle_source = "scenario"
     if overrides:
-        apply_overrides(sc, overrides)
+        apply_overrides(sc, overrides, given)
     return sc
 
 
@@ -406,11 +409,12 @@ def _check_experiment(exp: Experiment, units, record, decimation: int, file: str
         raise InputError(f"{where}: record decimation must be at least 1", file=file)
 
 
-def load_any(path: str | Path, overrides: dict[str, object] | None = None) -> Scenario:
-    """A scenario from a TOML file or an SSP archive (by suffix)."""
+def load_any(path: str | Path, overrides: dict[str, object] | None = None,
+             given: dict[str, str] | None = None) -> Scenario:
+    """A scenario from a TOML file or an SSP archive (by suffix); ``given``: as for :func:`load_ssp`."""
     from cosim.model.scenario import load_scenario
 
     p = Path(path)
     if p.suffix.lower() == ".ssp":
-        return load_ssp(p, overrides)
-    return load_scenario(p, overrides)
+        return load_ssp(p, overrides, given=given)
+    return load_scenario(p, overrides, given)

@@ -11,7 +11,9 @@ A scenario is::
     [record]                variables = ["unit.var", ...], decimation = 1
     [analysis]              channels, bands, window, requirement
 
-Paths are relative to the scenario file.  Every error is an :class:`InputError` naming the
+Paths (``fmu``, ``parameter_set``, ``analysis.requirement``) are relative to the folder of the
+scenario file (``load_scenario``: ``path.parent``), not to the current folder.  ``--set`` overrides:
+:mod:`cosim.model.overrides`.  Every error is an :class:`InputError` naming the
 file and the line, raised before any FMU is instantiated.
 """
 
@@ -112,6 +114,8 @@ class Scenario:
     text: str
     ports: dict[str, dict[str, Port]] = field(default_factory=dict)  # unit -> port name -> Port
     derived: set[tuple[str, str]] = field(default_factory=set)  # (unit, parameter) set by the steady start
+    overrides: dict[str, dict] = field(default_factory=dict)  # key -> what apply_overrides applied (the record)
+    settle_source: str = "default"  # where analysis.settle_time comes from: scenario, --set, derived, default
 
     def line_of(self, *keys: str) -> int | None:
         return find_line(self.text, *keys)
@@ -209,7 +213,7 @@ def _split_ref(ref, key: str, path: Path, text: str, line: int | None) -> tuple[
     return unit, var
 
 
-def _check_value(value, where: str, path: Path, line: int | None) -> None:
+def check_value(value, where: str, path: Path, line: int | None) -> None:
     """A parameter value: a finite number, a string or a boolean."""
     if isinstance(value, dict | list | datetime.date | datetime.time):
         raise InputError(f"{where} must be a number, string or boolean, got {value!r}", file=str(path), line=line)
@@ -232,7 +236,7 @@ def load_parameter_set(path: Path, section: str | None, where: str) -> dict:
     for k, v in data.items():
         if isinstance(v, dict):
             continue
-        _check_value(v, f"{where}: parameter {k!r}", path, find_line(text, *prefix, k))
+        check_value(v, f"{where}: parameter {k!r}", path, find_line(text, *prefix, k))
         out[k] = v
     return out
 
@@ -340,8 +344,10 @@ def check_analysis(analysis: dict, base: Path, path: Path, text: str) -> None:
         load_requirement(_path(base, req, "analysis.requirement", path, find_line(text, "analysis", "requirement")))
 
 
-def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) -> Scenario:
-    """Read and validate a scenario TOML file (structure and values, not the FMUs)."""
+def load_scenario(path: str | Path, overrides: dict[str, object] | None = None,
+                  given: dict[str, str] | None = None) -> Scenario:
+    """Read and validate a scenario TOML file (structure and values, not the FMUs), then apply
+    ``overrides`` (``given``: the command-line text of each, for the record; cosim.model.overrides)."""
     path = Path(path)
     raw, text = _read_toml(path)
     base = path.parent
@@ -411,7 +417,7 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
             raise InputError(f"units.{name}.parameters must be a table", file=str(path),
                              line=find_line(text, "units", name, "parameters"))
         for k, v in p.items():
-            _check_value(v, f"units.{name}.parameters.{k}", path, find_line(text, "units", name, "parameters", k))
+            check_value(v, f"units.{name}.parameters.{k}", path, find_line(text, "units", name, "parameters", k))
         params.update(p)
         units[name] = UnitSpec(name, fmu, params, line)
         declared = parse_port_maps(name, u["ports"], path, lambda *k: find_line(text, *k)) if "ports" in u else {}
@@ -503,60 +509,25 @@ def load_scenario(path: str | Path, overrides: dict[str, object] | None = None) 
         if u not in units:
             raise InputError(f"experiment.rates names unknown unit {u!r}", file=str(path),
                              line=find_line(text, "experiment", "rates"))
+    analysis = dict(analysis)  # overrides and the derived settle time change the copy, not sc.raw
     sc = Scenario(path, exp, units, conns, record, decimation, analysis, raw, text, ports)
+    if "settle_time" in analysis:
+        sc.settle_source = "scenario"
     if overrides:
-        apply_overrides(sc, overrides)
+        apply_overrides(sc, overrides, given)
     apply_initial_state(sc)
-    if "settle_time" not in analysis and (settle := derived_settle_time(sc)) is not None:
-        analysis["settle_time"] = settle
+    if "settle_time" not in sc.analysis and (settle := derived_settle_time(sc)) is not None:
+        sc.analysis["settle_time"] = settle
+        sc.settle_source = "derived"
     return sc
 
 
-def apply_overrides(sc: Scenario, overrides: dict[str, object]) -> None:
-    """Apply ``{"unit.param": value, "experiment.stop": value}`` to a loaded scenario.
+def apply_overrides(sc: Scenario, overrides: dict[str, object], given: dict[str, str] | None = None) -> None:
+    """Apply ``{"unit.param" | "experiment.key" | "analysis.key" | "record.key": value}`` to a loaded
+    scenario, checked like the file's values (:func:`cosim.model.overrides.apply_overrides`)."""
+    from cosim.model.overrides import apply_overrides as apply
 
-    The values are checked like the file's (an InputError names the override); the experiment
-    is checked again as a whole."""
-    exp_changed = False
-    for key, value in overrides.items():
-        if not isinstance(key, str) or "." not in key:
-            raise InputError(f"override {key!r} must be 'unit.parameter' or 'experiment.key'")
-        head, name = key.split(".", 1)
-        if head == "experiment":
-            if name not in EXPERIMENT_KEYS:
-                close = difflib.get_close_matches(name, EXPERIMENT_KEYS, n=1)
-                hint = f" (did you mean 'experiment.{close[0]}'?)" if close else ""
-                raise InputError(f"override {key!r}: unknown experiment key{hint}")
-            kind = EXPERIMENT_KEYS[name]
-            if kind in (float, int):
-                if isinstance(value, bool) or (kind is int and isinstance(value, float) and not value.is_integer()):
-                    raise InputError(f"override {key!r}: expected {'an integer' if kind is int else 'a number'}, "
-                                     f"got {value!r}")
-                try:
-                    value = kind(value)
-                except (TypeError, ValueError, OverflowError):
-                    raise InputError(f"override {key!r}: expected {'an integer' if kind is int else 'a number'}, "
-                                     f"got {value!r}") from None
-            elif kind is str:
-                value = str(value)
-            setattr(sc.experiment, name, value)
-            exp_changed = True
-        elif head in sc.units:
-            _check_value(value, f"override {key!r}", sc.path, None)
-            sc.units[head].parameters[name] = value
-        else:
-            close = difflib.get_close_matches(head, sc.units, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise InputError(f"override {key!r}: unknown unit {head!r}{hint}")
-    if exp_changed:
-        exp = sc.experiment
-        if exp.order is not None and (not isinstance(exp.order, list) or not all(isinstance(u, str) and u in sc.units
-                                                                                 for u in exp.order)):
-            raise InputError(f"override experiment.order: {exp.order!r} must be a list of unit names")
-        if not isinstance(exp.rates, dict) or any(u not in sc.units for u in exp.rates):
-            raise InputError(f"override experiment.rates: {exp.rates!r} must map unit names to integers")
-        check_experiment(exp, sc.path, "", origin="after the overrides")
-    apply_initial_state(sc)
+    apply(sc, overrides, given)
 
 
 def use_fmu_dir(sc: Scenario, fmu_dir: Path) -> None:
