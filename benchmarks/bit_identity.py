@@ -8,8 +8,10 @@ runs each scenario below under every algorithm with the CLI of both trees (``cos
 A --stop T --no-figures``), each on the FMUs built from its own ``fmus_src/`` (the third-party FMUs
 of ``build/third_party`` are shared). Every number
 of ``results.csv`` and of ``report.json`` (bands, lines, verdicts) must be identical: the script
-compares the SHA-256 of ``results.csv`` and the canonical JSON of the report with the run's wall
-times and paths removed. Exit status 1 if anything differs.
+compares the SHA-256 of ``results.csv`` (its column names without their units, ``loads.Tz [N.m]`` ->
+``loads.Tz``, so a tree that writes units and one that does not compare alike, and every value) and
+the canonical JSON of the report with the run's wall times, paths and archive hashes removed. Exit
+status 1 if anything differs.
 
 Only the CLI is used, so the check holds across a change of the package layout.
 """
@@ -32,7 +34,8 @@ SCENARIOS = ("scenarios/septa24_flight_microstep.toml", "scenarios/septa24_fligh
              "scenarios/motor_fixed_load_microstep.toml", "third_party/scenarios/breadboard_c_slip_ring.toml")
 ALGORITHMS = ("jacobi", "gauss-seidel", "iterative", "ecco")
 VOLATILE = {"wall_time_s", "elapsed_s", "real_time_factor", "created", "path", "scenario_path", "out_dir",
-            "written", "host", "python", "platform", "versions"}
+            "written", "host", "python", "platform", "versions",
+            "fmu", "sha256"}  # each tree's own build of the FMUs: another folder, other zip time stamps
 
 
 def _strip(obj, tree: str):
@@ -45,6 +48,15 @@ def _strip(obj, tree: str):
     if isinstance(obj, str):
         return obj.replace(tree, "<tree>")
     return obj
+
+
+def results_digest(path: Path) -> str:
+    """SHA-256 of a ``results.csv``: the column names without units (old and new headers alike), then
+    the value rows byte for byte."""
+    header, _, rows = path.read_bytes().partition(b"\n")
+    names = [h.strip().rsplit(" [", 1)[0] if h.strip().endswith("]") else h.strip()
+             for h in header.decode().split(",")]
+    return hashlib.sha256(",".join(names).encode() + b"\n" + rows).hexdigest()
 
 
 def collect(tree: Path, stop: float, out: Path, scenarios=SCENARIOS, sets: tuple[str, ...] = ()
@@ -70,7 +82,7 @@ def collect(tree: Path, stop: float, out: Path, scenarios=SCENARIOS, sets: tuple
                 continue
             rep = json.loads((d / "report.json").read_text())
             digests[key] = {
-                "results.csv": hashlib.sha256((d / "results.csv").read_bytes()).hexdigest(),
+                "results.csv": results_digest(d / "results.csv"),
                 "report.json": hashlib.sha256(json.dumps(_strip(rep, str(tree)), sort_keys=True).encode()).hexdigest(),
             }
             print(f"  {tree.name}: {key}", flush=True)

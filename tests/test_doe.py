@@ -42,8 +42,11 @@ def write_doe(tmp_path: Path, body: str, name: str = "doe.toml") -> Path:
 
 
 def read_summary(path: Path) -> list[dict]:
+    """Rows of ``summary.csv`` keyed by column name without its unit (``Tz_rms [N.m]`` -> ``Tz_rms``)."""
+    from cosim.analysis.records import split_column
+
     with open(path / "summary.csv") as fh:
-        return list(csv.DictReader(fh))
+        return [{split_column(k)[0]: v for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
 # ------------------------------------------------------------------------------------------

@@ -180,7 +180,9 @@ def test_results_files_and_metadata(tmp_path, all_fmus):
            "--fmu-dir", str(all_fmus), "--stop", "0.05", "--no-progress", "--no-figures"]
     p = subprocess.run(cmd, capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
-    header = (out / "results.csv").read_text().splitlines()[0].split(",")
+    from cosim.analysis.records import split_column
+
+    header = [split_column(h)[0] for h in (out / "results.csv").read_text().splitlines()[0].split(",")]
     assert header[0] == "time" and "loads.Tz" in header
     data = np.loadtxt(out / "results.csv", delimiter=",", skiprows=1)
     assert data.shape[0] == 501

@@ -118,7 +118,9 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
     ----------
     name : channel (``Tz``, ``Fx``, ...).
     time, x : the analysed window (s; channel unit).
-    result : this channel's analysis (``analyze_channel``), with its ``_spectra``.
+    result : this channel's analysis (``analyze_channel``), with its ``_spectra`` and its ``unit``
+        (the declared one, None: not declared; without the key, the load channel's unit of the
+        record format).
     out_dir : folder of the PNGs.
     requirement : mask drawn on the spectrum.
     f_max : upper end of the frequency axes (Hz); default: the analysis range
@@ -126,6 +128,8 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
     """
     plt = pyplot()
     unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
+    if "unit" in result:
+        unit = result["unit"] or "unit not declared"
     f_a, a, f_p, p = result["_spectra"]
     fs = 2.0 * float(f_a[-1])
     f_max = f_max or analysis_f_max(requirement, bands, fs)

@@ -3,9 +3,10 @@ and the platform's own ``results.csv``.
 
 A record is a CSV file with a header row whose first column is ``time`` (s, uniform,
 increasing).  Load channels are the columns named (or ending in ``.``) ``Fx, Fy, Fz``
-(N) and ``Tx, Ty, Tz`` (N.m).  A TOML sidecar of the same stem describes a measured test;
-unknown sidecar keys are kept and ignored.  Every problem is an :class:`InputError` that
-names the file and the line.
+(N) and ``Tx, Ty, Tz`` (N.m).  A column name may carry its unit, ``loads.Tz [N.m]`` (the header
+``cosim run`` writes, :func:`split_column`); a load channel or ``time`` in another unit is refused.
+A TOML sidecar of the same stem describes a measured test; unknown sidecar keys are kept and
+ignored.  Every problem is an :class:`InputError` that names the file and the line.
 """
 
 from __future__ import annotations
@@ -29,12 +30,36 @@ SIDECAR_REQUIRED = {
 }
 
 
+def column_label(name: str, unit: str | None) -> str:
+    """``name [unit]``, or ``name`` when no unit is declared (headers of ``results.csv``, ``summary.csv``)."""
+    return f"{name} [{unit}]" if unit else name
+
+
+def split_column(header: str) -> tuple[str, str | None]:
+    """``"loads.Tz [N.m]"`` -> ``("loads.Tz", "N.m")``; ``"loads.Tz"`` -> ``("loads.Tz", None)``."""
+    h = header.strip()
+    if h.endswith("]") and " [" in h:
+        name, unit = h[:-1].rsplit(" [", 1)
+        return name.strip(), unit.strip() or None
+    return h, None
+
+
 @dataclass
 class Record:
+    """A record: time (s), channels by their name without unit, the units the header or sidecar gives."""
+
     path: Path
     time: np.ndarray
-    channels: dict[str, np.ndarray]  # channel name (as in the header) -> samples
+    channels: dict[str, np.ndarray]  # channel name (as in the header, without its unit) -> samples
     sidecar: dict = field(default_factory=dict)
+    units: dict[str, str] = field(default_factory=dict)  # channel -> unit (header, else sidecar)
+
+    def unit_of(self, channel: str) -> str | None:
+        """The unit of a channel (``Tz`` or a column name): the record's, else the format's for a load."""
+        if channel in self.units:
+            return self.units[channel]
+        col = next((c for c in self.channels if c.rsplit(".", 1)[-1] == channel and c in self.units), None)
+        return self.units[col] if col is not None else CHANNEL_UNITS.get(channel)
 
     @property
     def fs(self) -> float:
@@ -76,10 +101,16 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
                 header = next(reader)
             except StopIteration:
                 raise InputError("empty file (no header row)", file=name, line=1) from None
-            header = [h.strip() for h in header]
+            split = [split_column(h) for h in header]
+            header = [h for h, _ in split]
             if not header or header[0] != "time":
                 raise InputError(f"first column must be 'time', got {header[0] if header else ''!r}",
                                  file=name, line=1)
+            units = {h: u for h, u in split if u is not None}
+            for h, u in units.items():
+                expected = "s" if h == "time" else CHANNEL_UNITS.get(h.rsplit(".", 1)[-1])
+                if expected is not None and u != expected:
+                    raise InputError(f"column {h!r} is in {u!r}; the analysis needs {expected!r}", file=name, line=1)
             if len(header) < 2:
                 raise InputError("no channel columns after 'time'", file=name, line=1)
             for j, h in enumerate(header):
@@ -128,13 +159,14 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
                          f"expected {med:.9g} s", file=name, line=lines[i + 1])
     channels = {h: data[:, j] for j, h in enumerate(header) if j > 0}
     sidecar = read_sidecar(path, required=require_sidecar)
+    units.pop("time", None)
     if sidecar:
         from cosim.model.scenario import find_line
 
         side = path.with_suffix(".toml")
         text = _sidecar_text(side)
-        units = sidecar.get("test", {}).get("channels", {})
-        for ch, unit in units.items():
+        declared = sidecar.get("test", {}).get("channels", {})
+        for ch, unit in declared.items():
             line = find_line(text, "test", "channels", ch)
             if ch not in channels:
                 raise InputError(f"sidecar declares channel {ch!r} that the CSV does not have "
@@ -143,11 +175,15 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
             if expected and unit != expected:
                 raise InputError(f"channel {ch!r} has unit {unit!r}, expected {expected!r}", file=str(side),
                                  line=line)
+            if ch in units and units[ch] != unit:
+                raise InputError(f"channel {ch!r} has unit {unit!r} here and {units[ch]!r} in the CSV header",
+                                 file=str(side), line=line)
+            units.setdefault(ch, unit)
         fs_side = sidecar.get("test", {}).get("sampling_rate")
         if fs_side and abs(fs_side * med - 1.0) > 1e-3:
             raise InputError(f"sidecar sampling_rate {fs_side} Hz disagrees with the time column "
                              f"({1 / med:.6g} Hz)", file=str(side), line=find_line(text, "test", "sampling_rate"))
-    return Record(path, t, channels, sidecar)
+    return Record(path, t, channels, sidecar, units)
 
 
 def _is_float(s: str) -> bool:

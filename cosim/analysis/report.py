@@ -61,13 +61,18 @@ def load_channels_of(columns: list[str], data: np.ndarray, wanted: list[str] | N
 def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: Path, bands=DEFAULT_BANDS,
                    requirement=None, settle_time: float = 0.0, figures: bool = True, title: str = "",
                    name: str = "analysis.json", extra: dict | None = None,
-                   not_evaluated: str | None = None) -> dict:
+                   not_evaluated: str | None = None, units: dict[str, str | None] | None = None) -> dict:
+    """Analyse ``channels`` (:func:`cosim.analysis.spectra.analyze`), write ``out_dir/name`` and the figures.
+
+    ``units``: channel -> its unit (from the FMU's model description or the record's header), written
+    as each channel's ``unit`` and on the figures' axes; ``extra``: blocks written beside ``analysis``.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if not channels:
         raise InputError("no load channel (Fx, Fy, Fz, Tx, Ty, Tz) to analyse")
     time, channels = uniform_channels(time, channels)  # variable step (ECCO): resample
-    res = analyze(time, channels, bands, requirement, settle_time, not_evaluated)
+    res = analyze(time, channels, bands, requirement, settle_time, not_evaluated, units=units)
     if figures:
         from cosim.analysis.plots import plot_channel
 

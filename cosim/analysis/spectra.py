@@ -168,8 +168,12 @@ def analyze_channel(x: np.ndarray, fs: float, bands=DEFAULT_BANDS, requirement: 
 
 def analyze(time: np.ndarray, channels: dict[str, np.ndarray], bands=DEFAULT_BANDS,
             requirement: Requirement | None = None, settle_time: float = 0.0,
-            not_evaluated: str | None = None) -> dict:
+            not_evaluated: str | None = None, units: dict[str, str | None] | None = None) -> dict:
     """Analyse every load channel after ``settle_time`` (s from the first sample).
+
+    ``units``: channel -> its unit (declared by the FMU or the record), written as the channel's
+    ``unit``: that of its rms, mean, peak-to-peak, line amplitudes, band levels, verdict levels and
+    limits (None: not declared).
 
     A record no longer than twice its settle time is analysed over its second half, and its
     verdicts are "not evaluated" (what it shows is the start-up transient, not the steady state);
@@ -193,9 +197,13 @@ def analyze(time: np.ndarray, channels: dict[str, np.ndarray], bands=DEFAULT_BAN
                     "settle_time_s": settle_time, "settle_time_requested_s": requested,
                     "not_evaluated": cut, "window": "flattop",
                     "requirement": requirement.name if requirement else None,
-                    "channels": list(channels)}}
+                    "channels": list(channels),
+                    "units": {"channel": "each channel's 'unit': its rms, mean, peak_to_peak, line amplitudes, "
+                                         "band rms and peak, verdict level and limit",
+                              "frequency": "Hz", "margin_db": "dB", "prominence_db": "dB", "time": "s"}}}
     for name, x in channels.items():
-        out[name] = analyze_channel(np.asarray(x)[sel], fs, bands, requirement, name, not_evaluated=cut)
+        out[name] = {"unit": (units or {}).get(name),
+                     **analyze_channel(np.asarray(x)[sel], fs, bands, requirement, name, not_evaluated=cut)}
     return out
 
 

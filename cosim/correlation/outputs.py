@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cosim.analysis.records import CHANNEL_UNITS
 from cosim.analysis.spectra import amplitude_spectrum
 from cosim.model.scenario import Scenario
 
@@ -75,12 +76,17 @@ def _iv(iv) -> str:
     return "" if not iv else f" [{iv[0]:.3g}, {iv[1]:.3g}]"
 
 
+def _u(unit: str | None) -> str:
+    """`` unit`` after a value (nothing for a value without a declared unit or of unit 1)."""
+    return f" {unit}" if unit and unit != "1" else ""
+
+
 def write_markdown(rep: dict, path: Path) -> None:
     """One-page summary of a correlation report (values with their 95 % intervals)."""
     ch = next(iter(rep["error_before"]))
     eb, ea = rep["error_before"][ch], rep["error_after"][ch]
     op = rep["operating_point"]
-    unit = "N" if ch.startswith("F") else "N.m"
+    unit = eb.get("unit") or CHANNEL_UNITS.get(ch, "unit not declared")
     det = rep["detection"]
     md = [f"# Correlation of {rep['record']}", "",
           f"Operating point: {op['mode']}, {op['microsteps']} microsteps, {op['peak_current']} A, "
@@ -102,7 +108,8 @@ def write_markdown(rep: dict, path: Path) -> None:
     md += ["", "## Effects added (value [95 % interval])", ""]
     for e in rep["effects_added"]:
         md.append(f"- **{e['label']}** in `{e['unit']}`: "
-                  + ", ".join(f"{k} = {v:.4g}{_iv(e['intervals'].get(k))}" for k, v in e["parameters"].items())
+                  + ", ".join(f"{k} = {v:.4g}{_u(e.get('parameter_units', {}).get(k))}{_iv(e['intervals'].get(k))}"
+                              for k, v in e["parameters"].items())
                   + (", " + ", ".join(f"{k} = {v:.4g} (set)" for k, v in e["fixed"].items()) if e["fixed"] else "")
                   + f"; signature {', '.join(f'{x:.4g}' for x in e['signature_hz'])} Hz; explains "
                   f"{100 * e['explained_fraction']:.0f} % of its residual in the fit window, "
@@ -110,11 +117,13 @@ def write_markdown(rep: dict, path: Path) -> None:
     if not rep["effects_added"]:
         md.append("- none: no candidate paid for its parameters and passed every falsification test.")
     md += ["", "## Parameters corrected (value [95 % interval])", ""]
-    md += [f"- `{u['unit']}.{u['parameter']}`: {u['before']:.4g} -> {u['after']:.4g}{_iv(u['interval'])} "
+    md += [f"- `{u['unit']}.{u['parameter']}`: {u['before']:.4g} -> {u['after']:.4g}{_u(u.get('parameter_unit'))}"
+           f"{_iv(u['interval'])} "
            f"({u['reason']})" for u in rep["parameter_updates"]] or ["- none"]
     md += ["", "## Candidates rejected", ""]
     md += [f"- {r['label']}: {r['reason']}" for r in rep["rejected"]] or ["- none"]
-    md += ["", f"## Lines (record vs model, {unit})", "", "| f [Hz] | order | record | model before | model after |",
+    md += ["", f"## Lines (record vs model, flat-top amplitude of {ch})", "",
+           f"| f [Hz] | order | record [{unit}] | model before [{unit}] | model after [{unit}] |",
            "|---|---|---|---|---|"]
     for lb, la in zip(eb["lines"], ea["lines"], strict=True):
         md.append(f"| {lb['freq_hz']:.3f} | {lb['order'] or 'fixed'} | {lb['measured']:.3g} | {lb['model']:.3g} "
@@ -144,7 +153,7 @@ def plot_correlation(cor: Correlator, rep: dict, out: Path) -> list[Path]:
 
     meas = cor.meas_full
     ch = cor.primary
-    unit = "N" if ch.startswith("F") else "N.m"
+    unit = cor.rec.unit_of(ch) or "unit not declared"
     f, a = amplitude_spectrum(meas[ch], cor.fs)
     _, b = amplitude_spectrum(cor.baseline.model[ch], cor.fs)
     _, c = amplitude_spectrum(cor.final.model[ch], cor.fs)

@@ -29,6 +29,7 @@ def errors(cor: Correlator, ev: Evaluation, lines: list[float] | None = None) ->
     out = {}
     white = cor.white_psd
     for ch, d in cor.meas_full.items():
+        unit = cor.rec.unit_of(ch)  # the record's (CSV header or sidecar), else the measured format's
         m = ev.model[ch]
         fp, pd = power_spectral_density(d, cor.fs, resolution=0.5)
         _, pm = power_spectral_density(m, cor.fs, resolution=0.5)
@@ -50,17 +51,29 @@ def errors(cor: Correlator, ev: Evaluation, lines: list[float] | None = None) ->
             edges.append([float(lo), float(hi)])
             pwr_d.append(rd ** 2)
             pwr_m.append(rm ** 2)
-        entry = {"log_spectral_distance_db": lsd, "nrmse": nrmse, "band_rms_error_db": bands, "bands_hz": edges,
-                 "band_record_power": pwr_d, "band_model_power": pwr_m}
+        entry = {"unit": unit, "log_spectral_distance_db": lsd, "nrmse": nrmse, "band_rms_error_db": bands,
+                 "bands_hz": edges, "band_record_power": pwr_d, "band_model_power": pwr_m,
+                 "band_power_unit": f"({unit})^2" if unit else None}
         if ch == cor.primary and lines is not None:
             dl = np.abs(complex_lines(d, cor.fs, lines))
             ml = np.abs(complex_lines(m, cor.fs, lines))
             tol = cor.s.line_tol_bins * cor.fs / len(d)
-            entry["lines"] = [{"freq_hz": float(f), "measured": float(a), "model": float(b),
+            entry["lines"] = [{"freq_hz": float(f), "measured": float(a), "model": float(b), "unit": unit,
                                "error_pct": float(100 * (b - a) / a) if a > 0 else None,
                                "order": cor.drive.order_of(f, tol)} for f, a, b in zip(lines, dl, ml, strict=True)]
         out[ch] = entry
     return out
+
+
+def parameter_unit(cor: Correlator, unit: str, name: str) -> str | None:
+    """The unit the FMU of scenario unit ``unit`` declares for its variable ``name`` (None: none)."""
+    from cosim.fmi.description import read_description, variable_unit
+
+    spec = cor.scenario.units.get(unit)
+    if spec is None:
+        return None
+    v = next((v for v in read_description(spec.fmu).md.modelVariables if v.name == name), None)
+    return variable_unit(v) if v is not None else None
 
 
 def unexplained(cor: Correlator, after: Evaluation) -> list[dict]:
@@ -112,7 +125,9 @@ def build(cor: Correlator) -> dict:
         for role, name in ident.names:
             latest[(role, name)] = ident
     for (role, name), ident in latest.items():
-        parameter_updates.append({"unit": cor.roles[role], "parameter": name, "before": ident.before[name],
+        parameter_updates.append({"unit": cor.roles[role], "parameter": name,
+                                  "parameter_unit": parameter_unit(cor, cor.roles[role], name),
+                                  "before": ident.before[name],
                                   "after": ident.after[name], "interval": ident.intervals.get(name),
                                   "reason": f"hardware identification: {ident.why[name]}",
                                   "label": "hardware_identification", "delta_bic": ident.delta_bic,
@@ -124,12 +139,15 @@ def build(cor: Correlator) -> dict:
         iv = fit.intervals()
         if a.proposal.update:
             for name, v in fit.values.items():
-                parameter_updates.append({"unit": unit, "parameter": name, "before": cor.nominal(eff.role, name),
+                parameter_updates.append({"unit": unit, "parameter": name,
+                                          "parameter_unit": parameter_unit(cor, unit, name),
+                                          "before": cor.nominal(eff.role, name),
                                           "after": v, "interval": iv.get(name), "reason": eff.description,
                                           "label": eff.label(), "delta_bic": a.delta_bic,
                                           "held_out_fraction": a.held_out_fraction})
         else:
             effects_added.append({"name": eff.name, "label": eff.label(), "unit": unit, "parameters": fit.values,
+                                  "parameter_units": {k: parameter_unit(cor, unit, k) for k in fit.values},
                                   "intervals": iv, "signature_hz": [float(x) for x in a.proposal.signature],
                                   "explained_fraction": a.explained_fraction, "held_out_fraction": a.held_out_fraction,
                                   "delta_bic": a.delta_bic, "searched": a.proposal.searched,
@@ -160,6 +178,6 @@ def build(cor: Correlator) -> dict:
         "held_out_s": (len(cor.t_full) - cor.fit_n) / cor.fs,
         "scenario": str(cor.scenario_path),
         "log": cor.log,
-        "units": {"frequency": "Hz", "amplitude": "N.m (Tz, Tx, Ty) or N (Fx, Fy, Fz)", "nrmse": "1",
+        "units": {"frequency": "Hz", "amplitude": "the channel's unit (error_before.CHANNEL.unit)", "nrmse": "1",
                   "log_spectral_distance_db": "dB", "band_rms_error_db": "dB", "alignment_delay_s": "s"},
     }

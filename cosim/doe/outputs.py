@@ -149,6 +149,27 @@ def summary_rows(plan: DoePlan, results: dict[int, dict]) -> tuple[list[str], li
     return cols, rows
 
 
+MOTORIZATION_UNITS = {"available_torque_Nm": "N.m", "required_torque_Nm": "N.m", "motorization_factor": "1",
+                      "torque_margin": "1"}
+
+
+def summary_units(plan: DoePlan, results: dict[int, dict], cols: list[str]) -> dict[str, str]:
+    """The unit of each ``summary.csv`` column that has one: a factor's as its FMU declares it, a
+    channel's levels in the unit its run's analysis gives (from the FMU), margins in dB."""
+    bands, _, channels = layout(plan, results)
+    units: dict[str, str] = dict(plan.units)
+    units.update(MOTORIZATION_UNITS)
+    for ch in channels:
+        unit = next((u for r in results.values()
+                     if (u := (((r.get("report") or {}).get("analysis") or {}).get(ch) or {}).get("unit"))), None)
+        units[f"{ch}_worst_margin_db"] = "dB"
+        if unit:
+            units[f"{ch}_rms"] = unit
+            for lo, hi in bands:
+                units[f"{ch}_{band_label(lo, hi)}_peak"] = units[f"{ch}_{band_label(lo, hi)}_rms"] = unit
+    return {c: units[c] for c in cols if c in units}
+
+
 def _cell(v) -> str:
     if v is None:
         return ""
@@ -159,11 +180,14 @@ def _cell(v) -> str:
     return str(v)
 
 
-def write_summary(out: Path, cols: list[str], rows: list[dict]) -> Path:
-    """``OUT/summary.csv`` (floats as their shortest round-trip repr; atomic)."""
+def write_summary(out: Path, cols: list[str], rows: list[dict], units: dict[str, str] | None = None) -> Path:
+    """``OUT/summary.csv`` (floats as their shortest round-trip repr; atomic); the header names each
+    column with its unit, ``Tz_rms [N.m]`` (:func:`summary_units`), a column without one alone."""
+    from cosim.analysis.records import column_label
+
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(cols)
+    w.writerow([column_label(c, (units or {}).get(c)) for c in cols])
     for row in rows:
         w.writerow([_cell(row.get(c)) for c in cols])
     path = out / "summary.csv"

@@ -20,7 +20,16 @@ from pathlib import Path
 from cosim.doe.design import run_count
 from cosim.doe.executors import Executor, TaskFailure, make_executor
 from cosim.doe.figures import write_figures
-from cosim.doe.outputs import json_default, layout, read_run, summary_rows, write_json, write_run, write_summary
+from cosim.doe.outputs import (
+    json_default,
+    layout,
+    read_run,
+    summary_rows,
+    summary_units,
+    write_json,
+    write_run,
+    write_summary,
+)
 from cosim.doe.plan import DoePlan, execute_run, failed_result, fmu_files, make_tasks, plan_doe
 from cosim.doe.sensitivity import sensitivity
 from cosim.doe.spec import load_doe
@@ -217,7 +226,7 @@ def _sweep(plan: DoePlan, out: Path, design_path: Path, t0: float, opts: DoeOpti
             {k: res.get(k) for k in ("run_id", "status", "error", "report", "wall_time_s")}, default=json_default))
         ran.append(res["run_id"])
         cols, rows = summary_rows(plan, results)
-        write_summary(out, cols, rows)
+        write_summary(out, cols, rows, summary_units(plan, results, cols))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(failed=sum(1 for r in results.values() if r["status"] != "ok"))
@@ -232,7 +241,7 @@ def _sweep(plan: DoePlan, out: Path, design_path: Path, t0: float, opts: DoeOpti
         if bar is not None:
             bar.close()
     cols, rows = summary_rows(plan, results)
-    summary = write_summary(out, cols, rows)
+    summary = write_summary(out, cols, rows, summary_units(plan, results, cols))
     bands, _, channels = layout(plan, results)
     sens = sensitivity(plan, rows, channels, bands)
     write_json(out / "sensitivity.json", sens)

@@ -57,6 +57,7 @@ class RunResult:
     wall_time: float = 0.0
     bond_summary: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
+    units: dict[str, str] = field(default_factory=dict)  # column -> unit its FMU declares (absent: none declared)
 
     def column(self, name: str) -> np.ndarray:
         try:
@@ -265,7 +266,20 @@ class Execution:
         times, data = recorder.result()
         return RunResult(times, columns + bond_cols, data, completed, stop_reason, error, state.k, alg.rejected,
                          alg.iterations, _time.perf_counter() - t_wall, bonds.summary(),
-                         {**self.system.describe(), "step_loop": self.step_loop})
+                         {**self.system.describe(), "step_loop": self.step_loop},
+                         self.column_units(columns + bond_cols, bonds.bonds))
+
+    def column_units(self, columns: list[str], bonds) -> dict[str, str]:
+        """The unit of each recorded column as its FMU declares it (columns without one are left out);
+        a bond's residuals: :meth:`BondLedger.column_units` from its effort's declared unit."""
+        def unit_of(ref: str) -> str | None:
+            unit, _, var = ref.partition(".")
+            v = self.units[unit].variables.get(var) if unit in self.units else None
+            return v.unit if v is not None else None
+
+        out = {c: u for c in columns if c in self.wiring.y_index and (u := unit_of(c))}
+        out.update(BondLedger.column_units(bonds, unit_of))
+        return out
 
     def _run_python(self, state: _State, n_steps: int, interrupt: _Interrupt, observers: list) -> None:
         """The step loop: the algorithm takes the step, the guard checks it, the observers see it."""

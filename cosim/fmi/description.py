@@ -53,6 +53,32 @@ class Description:
         v = next((v for v in self.md.modelVariables if v.name == name), None)
         return None if v is None else v.causality
 
+    @property
+    def guid(self) -> str | None:
+        """FMI 2.0 ``guid`` or FMI 3.0 ``instantiationToken``."""
+        return getattr(self.md, "guid", None) or getattr(self.md, "instantiationToken", None)
+
+    @property
+    def platforms(self) -> list[str]:
+        """Platforms the archive has a binary for (``binaries/PLATFORM/``), plus ``sources`` if it ships them."""
+        found = []
+        for info in self.entries:
+            parts = info.filename.split("/")
+            if len(parts) > 2 and parts[0] == "binaries" and parts[1] and parts[1] not in found:
+                found.append(parts[1])
+        if any(i.filename.startswith("sources/") and not i.is_dir() for i in self.entries):
+            found.append("sources")
+        return found
+
+
+def variable_unit(v) -> str | None:
+    """The unit a model variable declares: its own ``unit``, else its declared type's (None: no unit)."""
+    unit = getattr(v, "unit", None)
+    if unit:
+        return unit
+    declared = getattr(v, "declaredType", None)
+    return getattr(declared, "unit", None) or None
+
 
 def read_description(path: str | Path) -> Description:
     """Archive checks, hardened XML parse (no DTD/entities), then fmpy's schema validation.

@@ -25,7 +25,7 @@ from fmpy.model_description import ModelDescription
 
 from cosim.errors import InputError, UnitFailure
 from cosim.fmi.archive import check_binary, safe_extract
-from cosim.fmi.description import read_description
+from cosim.fmi.description import read_description, variable_unit
 
 FMI_OK_MAX = 1  # ok, warning
 FMI_ERROR = 3
@@ -142,8 +142,7 @@ class Unit:
         for v in self.md.modelVariables:
             self.variables[v.name] = Variable(
                 v.name, v.valueReference, _float_type(v.type), v.causality, v.variability,
-                getattr(v, "unit", None) or (v.declaredType.unit if getattr(v, "declaredType", None)
-                                             is not None and hasattr(v.declaredType, "unit") else None),
+                variable_unit(v),
                 desc.starts.get(v.name), v.description or "",
             )
         self.guid = getattr(self.md, "guid", None) or getattr(self.md, "instantiationToken", None)

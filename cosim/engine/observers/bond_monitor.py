@@ -198,6 +198,20 @@ class BondLedger:
             cols += [f"bond.{b.name}.energy_residual", f"bond.{b.name}.momentum_residual"]
         return cols
 
+    @staticmethod
+    def column_units(bonds, unit_of) -> dict[str, str]:
+        """Units of the residual columns: energy in J when effort and flow are declared in N.m and
+        rad/s or in A and V (their product is then W), momentum in the effort's unit times s.
+        ``unit_of("unit.variable")``: the unit the FMU declares, or None (then no unit is written)."""
+        out = {}
+        for b in bonds:
+            effort = unit_of(f"{b.up}.{b.up_effort}")
+            if (effort, unit_of(f"{b.up}.{b.up_flow}")) in (("N.m", "rad/s"), ("A", "V")):
+                out[f"bond.{b.name}.energy_residual"] = "J"
+            if effort:
+                out[f"bond.{b.name}.momentum_residual"] = f"{effort}.s"
+        return out
+
     def simulation_initialized(self, t0: float) -> None:
         if self.batch is None:
             self.mon.start()
