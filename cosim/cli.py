@@ -1,10 +1,12 @@
-"""Command line: ``cosim run | analyze | correlate | doe | export-ssp | export-fmu`` (docs/architecture.md
-section 6): parses the arguments, calls the library and prints; no library module imports it.
+"""Command line: ``cosim run | analyze | correlate | doe | inspect | export-ssp | export-fmu``
+(docs/architecture.md section 6): parses the arguments, calls the library and prints; no library
+module imports it.  Also installed as ``sada-cosim`` (the Open Simulation Platform's CLI is named
+``cosim`` too; README).
 
-Bad input exits with status 2 and one line ``error: ...`` naming the file, line, unit or
-variable; a unit failure at run time writes what was recorded and exits with status 1;
-Ctrl-C during a run writes what was recorded and exits with status 130 (docs/reliability.md).
-``--debug`` shows the Python traceback.
+Exit status, with or without ``--debug`` (which adds the Python traceback): 0 done; 1 a run that
+failed or stopped early (a unit failure: what was recorded is written; a DoE with a failed run);
+2 bad input, one line ``error: ...`` naming the file, line, unit, variable or override; 130 Ctrl-C
+(what was recorded is written; docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -13,52 +15,45 @@ import argparse
 import json
 import math
 import sys
+import traceback
 from pathlib import Path
 
-from cosim.errors import CosimError, InputError, UnitFailure
-from cosim.model.scenario import use_fmu_dir
+from cosim.errors import CosimError, InputError
+from cosim.model.scenario import ALGORITHMS, use_fmu_dir
+
+SET_HELP = ("override UNIT.PARAM, experiment.KEY, analysis.KEY (settle_time, bands, channels, requirement) or "
+            "record.KEY (decimation, variables); repeatable; `cosim inspect SCENARIO` lists them")
 
 
-def _parse_set(items: list[str]) -> dict[str, object]:
-    out: dict[str, object] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise InputError(f"--set {item!r}: expected unit.parameter=value")
-        k, v = item.split("=", 1)
-        k = k.strip()
-        v = v.strip()
-        value: object
-        try:
-            value = int(v)
-        except ValueError:
-            try:
-                value = float(v)
-            except ValueError:
-                value = {"true": True, "false": False}.get(v.lower(), v)
-        out[k] = value
-    return out
+def _overrides(args, options: tuple[str, ...] = ("stop", "step", "algorithm")) -> tuple[dict, dict]:
+    """``--set`` and ``--stop/--step/--algorithm`` as ``(values, given)`` (cosim.model.overrides)."""
+    from cosim.model.overrides import parse_set
+
+    values, given = parse_set(args.set)
+    for key in options:
+        value = getattr(args, key, None)
+        if value is not None:
+            values[f"experiment.{key}"] = value
+            given[f"experiment.{key}"] = f"--{key} {value}"
+    return values, given
+
+
+def _check_output(path: str, kind: str = "folder") -> None:
+    """``-o``: refuse before any work a path of the wrong kind (exit status 2)."""
+    p = Path(path)
+    if kind == "folder" and p.exists() and not p.is_dir():
+        raise InputError("the output path exists and is not a folder (-o names a folder)", file=str(p))
+    if kind == "file" and p.is_dir():
+        raise InputError("the output path is a folder (-o names the file to write)", file=str(p))
 
 
 def cmd_run(args) -> int:
-    from cosim.analysis.records import CHANNEL_UNITS
     from cosim.analysis.requirements import verdict_line
-    from cosim.model.scenario import load_scenario
+    from cosim.interop.ssp import load_any
     from cosim.pipeline import run_to_folder
 
-    overrides = _parse_set(args.set)
-    if args.stop is not None:
-        overrides["experiment.stop"] = args.stop
-    if args.algorithm:
-        overrides["experiment.algorithm"] = args.algorithm
-    if args.step is not None:
-        overrides["experiment.step"] = args.step
-    path = Path(args.scenario)
-    if path.suffix.lower() == ".ssp":
-        from cosim.interop.ssp import load_ssp
-
-        sc = load_ssp(path, overrides)
-    else:
-        sc = load_scenario(path, overrides)
+    _check_output(args.output)
+    sc = load_any(args.scenario, *_overrides(args))
     if args.fmu_dir:
         use_fmu_dir(sc, Path(args.fmu_dir))
     done = run_to_folder(sc, args.output, analysis=not args.no_analysis, figures=not args.no_figures,
@@ -70,7 +65,7 @@ def cmd_run(args) -> int:
         if ch == "meta":
             continue
         verdict = verdict_line(r)
-        unit = CHANNEL_UNITS.get(ch, "")
+        unit = r.get("unit") or "(unit not declared)"
         top = r["lines"][0] if r["lines"] else None
         line = f", strongest line {top['amplitude']:.3g} {unit} at {top['freq_hz']:.4g} Hz" if top else ""
         print(f"  {ch}: rms {r['rms']:.3g} {unit}{line}" + (f", {verdict}" if verdict else ""))
@@ -81,10 +76,11 @@ def cmd_run(args) -> int:
 
 
 def cmd_analyze(args) -> int:
-    from cosim.analysis.records import CHANNEL_UNITS, read_record
+    from cosim.analysis.records import read_record
     from cosim.analysis.report import analysis_settings, write_analysis
     from cosim.analysis.requirements import verdict_line
 
+    _check_output(args.output)
     rec = read_record(args.record)
     settings = {}
     if args.requirement:
@@ -99,12 +95,13 @@ def cmd_analyze(args) -> int:
     if not channels:
         raise InputError("record has no load channel (Fx, Fy, Fz, Tx, Ty, Tz)", file=str(rec.path))
     res = write_analysis(rec.time, channels, Path(args.output), bands, requirement, args.settle,
-                         figures=not args.no_figures, title=rec.path.stem)
+                         figures=not args.no_figures, title=rec.path.stem,
+                         units={ch: rec.unit_of(ch) for ch in channels})
     for ch, r in res.items():
         if ch != "meta":
             verdict = verdict_line(r)
-            print(f"{rec.path.name} {ch}: rms {r['rms']:.3g} {CHANNEL_UNITS.get(ch, '')}, {len(r['lines'])} lines"
-                  + (f", {verdict}" if verdict else ""))
+            print(f"{rec.path.name} {ch}: rms {r['rms']:.3g} {r.get('unit') or '(unit not declared)'}, "
+                  f"{len(r['lines'])} lines" + (f", {verdict}" if verdict else ""))
     return 0
 
 
@@ -113,6 +110,7 @@ def cmd_correlate(args) -> int:
 
     from cosim.correlation import BearingGeometry, Settings, correlate
 
+    _check_output(args.output)
     geometry = BearingGeometry()
     if args.bearing:
         try:
@@ -136,10 +134,15 @@ def cmd_correlate(args) -> int:
     print(f"{rep['record']}: {len(rep['effects_added'])} effect(s) added, {len(rep['parameter_updates'])} "
           f"parameter(s) corrected, {len(rep['unexplained'])} line(s) unexplained; {rep['model_runs']} model runs, "
           f"{time.perf_counter() - t0:.0f} s")
+
+    def unit(u) -> str:  # a value's unit as its FMU declares it (none for a ratio)
+        return f" {u}" if u and u != "1" else ""
+
     for e in rep["effects_added"]:
-        print(f"  + {e['label']} ({e['unit']}): " + ", ".join(f"{k} = {v:.4g}" for k, v in e["parameters"].items()))
+        print(f"  + {e['label']} ({e['unit']}): " + ", ".join(
+            f"{k} = {v:.4g}{unit(e.get('parameter_units', {}).get(k))}" for k, v in e["parameters"].items()))
     for u in rep["parameter_updates"]:
-        print(f"  ~ {u['unit']}.{u['parameter']}: {u['before']:.4g} -> {u['after']:.4g}")
+        print(f"  ~ {u['unit']}.{u['parameter']}: {u['before']:.4g} -> {u['after']:.4g}{unit(u.get('parameter_unit'))}")
     print(f"  {ch}: log-spectral distance {eb['log_spectral_distance_db']:.2f} -> "
           f"{ea['log_spectral_distance_db']:.2f} dB,"
           f" NRMSE {eb['nrmse']:.3f} -> {ea['nrmse']:.3f}  ({args.output}/correlation_report.md)")
@@ -149,9 +152,8 @@ def cmd_correlate(args) -> int:
 def cmd_doe(args) -> int:
     from cosim.doe import DoeOptions, run_doe
 
-    overrides = _parse_set(args.set)
-    if args.stop is not None:
-        overrides["experiment.stop"] = args.stop
+    _check_output(args.output)
+    overrides, _ = _overrides(args, ("stop",))
     options = DoeOptions(workers=args.workers, scheduler=args.scheduler, resume=args.resume,
                          retry_failed=args.retry_failed, progress=not args.no_progress, figures=not args.no_figures,
                          fmu_dir=args.fmu_dir, overrides=overrides, timeout=args.timeout)
@@ -170,15 +172,36 @@ def cmd_doe(args) -> int:
     return 1 if res.failed else 0
 
 
+def cmd_inspect(args) -> int:
+    path = Path(args.target)
+    if path.suffix.lower() == ".fmu":
+        from cosim.fmi.inspection import fmu_info, format_fmu
+
+        info = fmu_info(path)
+        text, unreadable = format_fmu(info), []
+    else:
+        from cosim.interop.ssp import load_any
+        from cosim.model.inspection import format_scenario, scenario_info
+
+        sc = load_any(path, *_overrides(args, ()))
+        if args.fmu_dir:
+            use_fmu_dir(sc, Path(args.fmu_dir))
+        info = scenario_info(sc)
+        text = format_scenario(info)
+        unreadable = [f"unit {n!r}: {u['error']}" for n, u in info["units"].items() if u.get("error")]
+    print(json.dumps(info, indent=2, default=str) if args.json else text)
+    if unreadable:  # the scenario cannot run as it is: bad input
+        print(f"error: {'; '.join(unreadable)}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _export_scenario(args):
     """The scenario (TOML or SSP) of an export command, with its overrides and --fmu-dir."""
     from cosim.interop.ssp import load_any
 
-    overrides = _parse_set(args.set)
-    for key, value in (("stop", args.stop), ("step", args.step), ("algorithm", args.algorithm)):
-        if value is not None:
-            overrides[f"experiment.{key}"] = value
-    sc = load_any(args.scenario, overrides)
+    _check_output(args.output, "file")
+    sc = load_any(args.scenario, *_overrides(args))
     if args.fmu_dir:
         use_fmu_dir(sc, Path(args.fmu_dir))
     return sc
@@ -207,8 +230,8 @@ def _add_export_options(e) -> None:
     e.add_argument("-o", "--output", required=True, help="file to write")
     e.add_argument("--stop", type=float, help="override experiment.stop (s)")
     e.add_argument("--step", type=float, help="override experiment.step (s)")
-    e.add_argument("--algorithm", help="override experiment.algorithm")
-    e.add_argument("--set", action="append", metavar="UNIT.PARAM=VALUE", help="override a parameter")
+    e.add_argument("--algorithm", choices=ALGORITHMS, help="override experiment.algorithm")
+    e.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     e.add_argument("--fmu-dir", help="take the FMUs from this folder (same file names)")
     e.add_argument("--no-shim", action="store_true",
                    help="keep pythonfmu binaries as built (non-Python hosts then need LD_PRELOAD of libpython)")
@@ -226,7 +249,9 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="cosim", description="SADA micro-vibration co-simulation platform")
+    prog = "sada-cosim" if Path(sys.argv[0]).name == "sada-cosim" else "cosim"
+    p = _Parser(prog=prog, description="SADA micro-vibration co-simulation platform (exit status: 0 done, 1 a run "
+                "that failed or stopped early, 2 bad input, 130 interrupted; README)")
     p.add_argument("--debug", action="store_true", help="show Python tracebacks")
     p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
@@ -236,8 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", required=True, help="output folder")
     r.add_argument("--stop", type=float, help="override experiment.stop (s)")
     r.add_argument("--step", type=float, help="override experiment.step (s)")
-    r.add_argument("--algorithm", help="override experiment.algorithm")
-    r.add_argument("--set", action="append", metavar="UNIT.PARAM=VALUE", help="override a parameter")
+    r.add_argument("--algorithm", choices=ALGORITHMS, help="override experiment.algorithm")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP)
     r.add_argument("--fmu-dir", help="take the FMUs from this folder (same file names)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="no PNG figures")
@@ -279,12 +304,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--resume", action="store_true", help="continue the sweep in OUTPUT, skipping finished runs")
     d.add_argument("--retry-failed", action="store_true", help="with --resume: run the failed runs again")
     d.add_argument("--stop", type=float, help="override experiment.stop (s) of every run")
-    d.add_argument("--set", action="append", metavar="UNIT.PARAM=VALUE", help="override a base parameter")
+    d.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP + " (of every run)")
     d.add_argument("--timeout", type=float, help="kill and fail a run longer than this (s, process pool)")
     d.add_argument("--fmu-dir", help="take the FMUs from this folder (same file names)")
     d.add_argument("--no-progress", action="store_true", help="no progress bar")
     d.add_argument("--no-figures", action="store_true", help="no PNG figures")
     d.set_defaults(func=cmd_doe)
+
+    i = sub.add_parser("inspect", help="what an FMU declares, or what a scenario runs and what --set accepts")
+    i.add_argument("target", help="an FMU (.fmu), or a scenario TOML file or SSP archive")
+    i.add_argument("--json", action="store_true", help="print JSON instead of text")
+    i.add_argument("--set", action="append", metavar="KEY=VALUE", help=SET_HELP + " (scenario)")
+    i.add_argument("--fmu-dir", help="take the scenario's FMUs from this folder (same file names)")
+    i.set_defaults(func=cmd_inspect)
 
     e = sub.add_parser("export-ssp", help="write the scenario as an SSP 1.0 archive (FMUs, .ssd, .ssv)")
     _add_export_options(e)
@@ -303,7 +335,18 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+def _fail(args, code: int, message: str) -> int:
+    """One ``error: ...`` line (after the traceback with ``--debug``) and the exit status ``code``."""
+    if getattr(args, "debug", False):
+        traceback.print_exc()
+    print(f"error: {message}", file=sys.stderr)
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; the exit status (README "Exit status"), the same with ``--debug``:
+    0 done; 1 a run that failed or stopped early (a unit failure, a DoE with a failed run), an
+    environment or internal error; 2 bad input (arguments, files, overrides, ``-o``); 130 Ctrl-C."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -313,37 +356,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except InputError as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except UnitFailure as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except CosimError as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return _fail(args, 2, str(exc))
+    except CosimError as exc:  # UnitFailure and the environment (Ecos not installed, ...)
+        return _fail(args, 1, str(exc))
     except KeyboardInterrupt:
-        if args.debug:
-            raise
-        print("error: interrupted", file=sys.stderr)
-        return 130
+        return _fail(args, 130, "interrupted")
     except OSError as exc:  # output folder not writable, disk full, ...
-        if args.debug:
-            raise
         where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
-        print(f"error: {exc.strerror or exc}{where}", file=sys.stderr)
-        return 1
+        return _fail(args, 1, f"{exc.strerror or exc}{where}")
     except Exception as exc:  # a bug: one line, the traceback with --debug
-        if args.debug:
-            raise
-        print(f"error: internal error: {type(exc).__name__}: {' '.join(str(exc).split())} "
-              "(run with --debug for the traceback)", file=sys.stderr)
-        return 1
+        return _fail(args, 1, f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())} "
+                              "(run with --debug for the traceback)")
 
 
 def entry() -> None:
