@@ -131,3 +131,16 @@ def test_correlation_line_table_has_units(tmp_path):
     md = (tmp_path / "c.md").read_text()
     assert "| f [Hz] | order | record [N.m] | model before [N.m] | model after [N.m] |" in md
     assert "`motor.detent_torque`: 0.01 -> 0.012 N.m [0.011, 0.013]" in md
+
+
+def test_ringing_warning_gives_the_channel_unit():
+    import math
+
+    from cosim.analysis.ringing import ringing
+
+    t = np.arange(0.0, 10.0, 1e-3)
+    x = 0.04 * np.sin(2 * math.pi * 2.8 * t) + 0.5 * np.exp(-t / 30.0) * np.sin(2 * math.pi * 1.06 * t)
+    (r,) = ringing(t, {"Tz": x}, [(0.0, 5.0)], settle_time=1.0, units={"Tz": "N.m"})
+    (f1, a1), (_, a2) = r["first"], r["second"]
+    assert f"the strongest line is {a1:.3g} N.m at {f1:.3g} Hz" in r["message"]
+    assert f"and {a2:.3g} N.m at" in r["message"]

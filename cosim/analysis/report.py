@@ -82,7 +82,7 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
                          bands=bands)
     clean = strip_spectra(res)
     # stationarity of the analysed window (cosim.analysis.ringing): in report.json and on the console
-    rings = ringing(time, channels, bands, res["meta"]["settle_time_s"])
+    rings = ringing(time, channels, bands, res["meta"]["settle_time_s"], units=units)
     clean["meta"]["ringing"] = rings
     clean["meta"]["warnings"] = [r["message"] for r in rings]
     for r in rings:

@@ -55,7 +55,7 @@ def _band_peak(f: np.ndarray, a: np.ndarray, lo: float, hi: float) -> tuple[floa
 
 
 def ringing(time: np.ndarray, channels: dict[str, np.ndarray], bands, settle_time: float = 0.0,
-            tolerance: float = RINGING_TOLERANCE) -> list[dict]:
+            tolerance: float = RINGING_TOLERANCE, units: dict[str, str | None] | None = None) -> list[dict]:
     """Bands whose strongest line changes by more than ``tolerance`` between the window's halves.
 
     Parameters
@@ -64,6 +64,7 @@ def ringing(time: np.ndarray, channels: dict[str, np.ndarray], bands, settle_tim
     channels : channel name -> samples (N or N.m).
     bands : ``[(f_lo, f_hi), ...]`` in Hz.
     settle_time : s from the first sample left out, as in the analysis.
+    units : channel -> its unit, written after the line amplitudes of the message.
 
     Returns
     -------
@@ -80,6 +81,7 @@ def ringing(time: np.ndarray, channels: dict[str, np.ndarray], bands, settle_tim
     out = []
     for name, x in channels.items():
         x = np.asarray(x, dtype=float)[sel]
+        u = f" {(units or {}).get(name)}" if (units or {}).get(name) else ""
         f_h, a_h = amplitude_spectrum(x, fs, window="hann")
         f1, a1 = amplitude_spectrum(x[:half], fs)
         f2, a2 = amplitude_spectrum(x[half:2 * half], fs)
@@ -101,8 +103,8 @@ def ringing(time: np.ndarray, channels: dict[str, np.ndarray], bands, settle_tim
                 out.append({
                     "channel": name, "f_lo": float(lo), "f_hi": float(hi), "first": p1, "second": p2,
                     "change": change, "window_s": float(t[-1] - t[0]),
-                    "message": (f"{name} [{lo:g}, {hi:g}] Hz: the strongest line is {p1[1]:.3g} at {p1[0]:.3g} Hz "
-                                f"in the first half of the analysed window and {p2[1]:.3g} at {p2[0]:.3g} Hz in "
+                    "message": (f"{name} [{lo:g}, {hi:g}] Hz: the strongest line is {p1[1]:.3g}{u} at {p1[0]:.3g} "
+                                f"Hz in the first half of the analysed window and {p2[1]:.3g}{u} at {p2[0]:.3g} Hz in "
                                 f"the second ({100 * change:+.1f} %, tolerance {100 * tolerance:.0f} %): the "
                                 f"window is not stationary (a start transient still rings?); start in "
                                 f"equilibrium (experiment.initial_state = \"steady\") or analyse later "
