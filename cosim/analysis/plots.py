@@ -138,6 +138,14 @@ def save_figure(plt, fig, path: Path, layout: bool = True) -> Path:
     return path
 
 
+def channel_unit(name: str, result: dict) -> str:
+    """The unit of a channel's axes: its analysis' ``unit`` (the declared one; None: not declared),
+    else the load channel's unit of the record format."""
+    if "unit" in result:
+        return result["unit"] or "unit not declared"
+    return CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
+
+
 def _envelope(time: np.ndarray, x: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, min, max) per column: a dense record drawn as its envelope instead of a solid block."""
     n = len(x) // bins
@@ -183,7 +191,7 @@ def spectrum_figure(plt, name: str, result: dict, requirement: Requirement | Non
     """The flat-top amplitude spectrum of one channel with its requirement mask and its strongest
     lines labelled (frequency, drive order from ``namer``); ``zero``: the channel is identically
     zero.  The layout is final: save the figure as it is."""
-    unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
+    unit = channel_unit(name, result)
     f_a, a = result["_spectra"][0], result["_spectra"][1]
     f_max = f_max or analysis_f_max(requirement, bands, 2.0 * float(f_a[-1]))
     fig, ax = plt.subplots(figsize=(8, 4.4))
@@ -227,7 +235,9 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
     ----------
     name : channel (``Tz``, ``Fx``, ...).
     time, x : the analysed window (s; channel unit).
-    result : this channel's analysis (``analyze_channel``), with its ``_spectra``.
+    result : this channel's analysis (``analyze_channel``), with its ``_spectra`` and its ``unit``
+        (the declared one, None: not declared; without the key, the load channel's unit of the
+        record format).
     out_dir : folder of the PNGs.
     requirement : mask drawn on the spectrum.
     f_max : upper end of the frequency axes (Hz); default: the analysis range
@@ -237,7 +247,7 @@ def plot_channel(name: str, time: np.ndarray, x: np.ndarray, result: dict, out_d
     on_figure : called with each PNG's path once it is written (progress).
     """
     plt = pyplot()
-    unit = CHANNEL_UNITS.get(name.rsplit(".", 1)[-1], "")
+    unit = channel_unit(name, result)
     f_a, a, f_p, p = result["_spectra"]
     fs = 2.0 * float(f_a[-1])
     f_max = f_max or analysis_f_max(requirement, bands, fs)

@@ -61,18 +61,21 @@ def load_channels_of(columns: list[str], data: np.ndarray, wanted: list[str] | N
 def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: Path, bands=DEFAULT_BANDS,
                    requirement=None, settle_time: float = 0.0, figures: bool = True, title: str = "",
                    name: str = "analysis.json", extra: dict | None = None,
-                   not_evaluated: str | None = None, drive=None, on_figure=None) -> dict:
-    """Analyse the load ``channels`` and write ``name`` (JSON) and, with ``figures``, the PNGs.
+                   not_evaluated: str | None = None, drive=None, on_figure=None,
+                   units: dict[str, str | None] | None = None) -> dict:
+    """Analyse ``channels`` (:func:`cosim.analysis.spectra.analyze`), write ``out_dir/name`` and the figures.
 
     ``drive``: the run's :class:`cosim.analysis.drive_orders.DriveFrequencies`, whose orders label the
-    spectra's lines (None: frequencies only); ``on_figure``: called with each PNG's path once written.
+    spectra's lines (None: frequencies only); ``on_figure``: called with each PNG's path once written;
+    ``units``: channel -> its unit (from the FMU's model description or the record's header), written
+    as each channel's ``unit`` and on the figures' axes; ``extra``: blocks written beside ``analysis``.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if not channels:
         raise InputError("no load channel (Fx, Fy, Fz, Tx, Ty, Tz) to analyse")
     time, channels = uniform_channels(time, channels)  # variable step (ECCO): resample
-    res = analyze(time, channels, bands, requirement, settle_time, not_evaluated)
+    res = analyze(time, channels, bands, requirement, settle_time, not_evaluated, units=units)
     if figures:
         from cosim.analysis.drive_orders import order_namer
         from cosim.analysis.plots import plot_channel
@@ -83,7 +86,7 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
                          bands=bands, namer=order_namer(drive, r["frequency_resolution_hz"]), on_figure=on_figure)
     clean = strip_spectra(res)
     # stationarity of the analysed window (cosim.analysis.ringing): in report.json and on the console
-    rings = ringing(time, channels, bands, res["meta"]["settle_time_s"])
+    rings = ringing(time, channels, bands, res["meta"]["settle_time_s"], units=units)
     clean["meta"]["ringing"] = rings
     clean["meta"]["warnings"] = [r["message"] for r in rings]
     for r in rings:

@@ -60,6 +60,7 @@ class RunResult:
     wall_time: float = 0.0
     bond_summary: dict = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
+    units: dict[str, str] = field(default_factory=dict)  # column -> unit its FMU declares (absent: none declared)
 
     def column(self, name: str) -> np.ndarray:
         try:
@@ -258,7 +259,8 @@ class Execution:
         if exp.real_time:
             every = 1 if variable else steps_per_deadline(exp.step)
             pacer = RealTimePacer(exp.real_time, every, cap if variable else n_steps // every + 1)
-        stream = Stream(self.sink, recorder, columns + bond_cols, BLOCK, self.stream_interval_s,
+        col_units = self.column_units(columns + bond_cols, bonds.bonds)
+        stream = Stream(self.sink, recorder, columns + bond_cols, col_units, BLOCK, self.stream_interval_s,
                         ledger=ledger if bonds.n else None) if self.sink is not None else None
         observers = [recorder] + ([ledger] if bonds.n else []) + ([stream] if stream is not None else []) \
             + ([progress] if progress is not None else []) + self._observers + ([pacer] if pacer is not None else [])
@@ -295,7 +297,19 @@ class Execution:
         return RunResult(times, columns + bond_cols, data, completed, stop_reason, error, state.k, alg.rejected,
                          alg.iterations, _time.perf_counter() - t_wall, bonds.summary(),
                          {**self.system.describe(), "step_loop": self.step_loop,
-                          **({"real_time": pacer.summary()} if pacer is not None else {})})
+                          **({"real_time": pacer.summary()} if pacer is not None else {})}, col_units)
+
+    def column_units(self, columns: list[str], bonds) -> dict[str, str]:
+        """The unit of each recorded column as its FMU declares it (columns without one are left out);
+        a bond's residuals: :meth:`BondLedger.column_units` from its effort's declared unit."""
+        def unit_of(ref: str) -> str | None:
+            unit, _, var = ref.partition(".")
+            v = self.units[unit].variables.get(var) if unit in self.units else None
+            return v.unit if v is not None else None
+
+        out = {c: u for c in columns if c in self.wiring.y_index and (u := unit_of(c))}
+        out.update(BondLedger.column_units(bonds, unit_of))
+        return out
 
     def _run_python(self, state: _State, n_steps: int, interrupt: _Interrupt, observers: list) -> None:
         """The step loop: the algorithm takes the step, the guard checks it, the observers see it."""

@@ -41,6 +41,18 @@ COMPRESSIONS = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflate", z
 _DTD = re.compile(rb"<!\s*(DOCTYPE|ENTITY)", re.I)
 
 
+def file_sha256(path: str | Path) -> str | None:
+    """SHA-256 (hex) of a file, e.g. an FMU archive (recorded with each result); None if it cannot be read."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
 def check_archive(fmu: Path) -> list[zipfile.ZipInfo]:
     """Validate the archive's table of contents; return its entries or raise InputError."""
     fmu = Path(fmu)
@@ -149,15 +161,6 @@ def binary_path(fmi_version: str, model_identifier: str) -> str:
     if fmi_version.startswith("3"):
         return f"binaries/{fmpy.platform_tuple}/{model_identifier}{fmpy.sharedLibraryExtension}"
     return f"binaries/{fmpy.platform}/{model_identifier}{fmpy.sharedLibraryExtension}"
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 (hex) of a file's bytes, read in blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def check_expansion(total: int, packed: int, name: str) -> None:

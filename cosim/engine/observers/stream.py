@@ -20,7 +20,7 @@ import numpy as np
 class RowSink(Protocol):
     """Where streamed rows go (time in s, one row per recorded communication point)."""
 
-    def begin(self, columns: list[str]) -> None: ...
+    def begin(self, columns: list[str], units: dict[str, str]) -> None: ...
 
     def rows(self, times: np.ndarray, data: np.ndarray) -> None: ...
 
@@ -35,15 +35,17 @@ class Stream:
     sink : RowSink
     recorder : the execution's :class:`Recorder`.
     columns : names of the recorded columns (without ``time``).
+    units : column -> the unit its FMU declares.
     every : steps between two flush points of the Python loop (the native loop calls
         :meth:`block_complete` after each block).
     interval_s : s of wall time between two flushes at most once (0: at every flush point).
     """
 
-    def __init__(self, sink: RowSink, recorder, columns: list[str], every: int, interval_s: float = 1.0,
-                 ledger=None):
+    def __init__(self, sink: RowSink, recorder, columns: list[str], units: dict[str, str], every: int,
+                 interval_s: float = 1.0, ledger=None):
         self.sink = sink
         self.recorder = recorder
+        self.units = dict(units)
         self.ledger = ledger  # rows are final up to ledger.final (its residual columns are filled per block)
         self.columns = list(columns)
         self.every = max(int(every), 1)
@@ -52,7 +54,7 @@ class Stream:
         self._last = 0.0
 
     def simulation_initialized(self, t0: float) -> None:
-        self.sink.begin(self.columns)
+        self.sink.begin(self.columns, self.units)
         self._last = time.perf_counter()
 
     def step_complete(self, k: int, t: float, h: float) -> None:
