@@ -56,8 +56,8 @@ def test_an_impossible_factor_misses_every_deadline(all_fmus, monkeypatch):
 
 def test_pacer_waits_until_each_deadline():
     pacer = RealTimePacer(1.0, every=1, capacity=8)
+    start = time.perf_counter()  # before the pacer's own clock starts: the elapsed time is at least its
     pacer.simulation_initialized(0.0)
-    start = time.perf_counter()
     for k in range(1, 6):
         pacer.step_complete(k, k * 2e-3, 2e-3)
         # the wait ends at (or after) the deadline, never before it

@@ -59,7 +59,7 @@ def test_sigkill_leaves_the_flushed_rows_marked_incomplete(all_fmus, tmp_path):
     assert not (staged / "results.meta.json").exists()
     lines = csv.read_text().splitlines()
     header = lines[0].split(",")
-    assert header[0] == "time"
+    assert header[0] == "time [s]" and "loads.Tz [N.m]" in header  # units in the header, as write_csv
     rows = np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
     assert rows.shape[1] == len(header) and np.all(np.isfinite(rows))
     assert np.allclose(np.diff(rows[:, 0]), 1e-4)  # whole rows, from t = 0, none missing
