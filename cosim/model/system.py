@@ -72,8 +72,9 @@ class System:
         self.loops = self._algebraic_loops()
         if self.loops:
             cycle = " -> ".join(self.loops[0] + [self.loops[0][0]])
-            raise InputError(f"algebraic loop through direct feed-through: {cycle}; break it with a "
-                             "unit without feed-through or use the iterative algorithm", file=self.file)
+            raise InputError(f"algebraic loop through direct feed-through: {cycle}; the master refuses an "
+                             "algebraic loop under every algorithm (the iterative one as well): break it with a "
+                             "unit that has no direct feed-through on one of these connections", file=self.file)
         self.topo_order = self._topological_order()
         self.order = self._order()
         self.bonds = self._bonds()
