@@ -23,6 +23,7 @@ def _tag(folder) -> str:
 def test_a_complete_run_replaces_the_folder_and_leaves_nothing_beside_it(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
+    _write_run(out, True, "old")
     (out / "stale_figure.png").write_text("from an older run")
     with OutputFolder(out) as staged:
         assert (staged.path / MARKER).exists() and not (out / MARKER).exists()
@@ -116,3 +117,23 @@ def test_the_current_folder_or_a_parent_is_refused(tmp_path, monkeypatch):
         with pytest.raises(InputError, match="current folder"):
             OutputFolder(bad)
     OutputFolder("sub")  # a folder of its own is fine
+
+
+def test_a_folder_with_the_users_own_files_is_never_replaced(tmp_path):
+    """-o naming a folder of the user's (a project folder, the folder of the record) would have been
+    replaced as a whole, deleting its files: refused before anything runs, and left as it was."""
+    out = tmp_path / "project"
+    out.mkdir()
+    (out / "E1.csv").write_text("time,Tz\n")
+    with pytest.raises(InputError, match="holds files that no cosim run wrote"):
+        OutputFolder(out)
+    assert sorted(p.name for p in out.iterdir()) == ["E1.csv"]
+    # an empty folder, and an output of ours (it carries the .cosim-output mark), may be replaced
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with OutputFolder(empty) as staged:
+        (staged.path / "x.txt").write_text("x")
+        staged.commit(completed=True)
+    assert (empty / ".cosim-output").exists()
+    with OutputFolder(empty) as staged:
+        staged.commit(completed=True)

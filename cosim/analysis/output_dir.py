@@ -13,7 +13,8 @@ complete.
 A lock per output folder (``fcntl.flock`` on ``.NAME.lock`` beside it) refuses a second writer
 with an :class:`InputError` (exit 2) instead of letting two runs interleave their files.  The
 output path is checked before the run starts: not empty, not a symbolic link, not a file, in a
-folder this process can write.
+folder this process can write, and, when it exists, empty or an output of ours (``.cosim-output``):
+a folder with the user's own files is never replaced.
 
 POSIX only (``fcntl``), as the rest of the platform.
 """
@@ -30,6 +31,18 @@ from pathlib import Path
 from cosim.errors import InputError
 
 MARKER = "INCOMPLETE"
+OWNER = ".cosim-output"  # in every output folder we write: a folder without it is not ours to replace
+# what outputs written before the OWNER mark existed hold
+LEGACY_OUTPUTS = ("results.meta.json", "report.json", "correlation_report.json", "analysis.json")
+
+
+def replaceable(folder: Path) -> bool:
+    """Whether the existing ``folder`` may be replaced as a whole: empty, or an output of ours."""
+    try:
+        names = {p.name for p in folder.iterdir()}
+    except OSError:
+        return False
+    return not names or OWNER in names or MARKER in names or any(n in names for n in LEGACY_OUTPUTS)
 
 
 def _complete_run(folder: Path) -> bool:
@@ -72,6 +85,9 @@ class OutputFolder:
                              file=str(self.target))
         if self.target.exists() and not self.target.is_dir():
             raise InputError("the output path exists and is not a folder", file=str(self.target))
+        if self.target.is_dir() and not replaceable(self.target):
+            raise InputError("the output folder holds files that no cosim run wrote; it would be replaced as a "
+                             "whole: name a new or empty folder", file=str(self.target))
         self.parent = self.target.parent
         try:
             self.parent.mkdir(parents=True, exist_ok=True)
@@ -124,6 +140,7 @@ class OutputFolder:
                 shutil.rmtree(self.path)
             self.path.mkdir()
             (self.path / MARKER).write_text(f"run in progress: pid {os.getpid()}, started {time.ctime()}\n")
+            (self.path / OWNER).write_text("written by cosim: this folder is replaced as a whole by the next run\n")
         except OSError as exc:
             self._release()
             raise InputError(f"cannot write into the folder of the output: {exc.strerror}",
@@ -156,7 +173,7 @@ class OutputFolder:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
-            if self.final is None and self.path.exists() and [p.name for p in self.path.iterdir()] == [MARKER]:
+            if self.final is None and self.path.exists() and {p.name for p in self.path.iterdir()} <= {MARKER, OWNER}:
                 shutil.rmtree(self.path, ignore_errors=True)  # nothing was written: nothing to keep
             elif self.final is None and self.path.exists():
                 # an error while writing: keep what was written, marked, where it cannot pass for a result

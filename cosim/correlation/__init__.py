@@ -40,26 +40,32 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
     round is done (run count, elapsed time, best dBIC so far).
     Returns the report (the content of ``correlation_report.json``).
     """
+    from cosim.analysis.output_dir import OutputFolder
+
     rec = read_record(record_path, require_sidecar=True)
-    out = Path(out_dir)
+    folder = OutputFolder(out_dir)  # checked before the record's model runs: path, writable, not the user's files
     cor = Correlator(rec, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
-    out.mkdir(parents=True, exist_ok=True)  # after the record and model were checked: a refusal writes nothing
     cor.echo = echo
     cor.progress = progress
-    try:
-        cor.run()
-        rep = build(cor)
-    finally:
-        cor.runner.close()
-    step = float(cor.runner.base.get("experiment.step", cor.scenario.experiment.step))
-    stop = on_step_grid(0.0, cor.op.drive_time + cor.op.duration, step)
-    params = {**cor.runner.base, **cor.final.params, "experiment.stop": stop}
-    write_scenario(copy.deepcopy(cor.scenario), params, out / "correlated_scenario.toml",
-                   f"{cor.scenario_path.stem} correlated with {rec.path.name}")
-    (out / "correlation_report.json").write_text(json_out.dumps(rep, indent=2, default=float))
-    write_markdown(rep, out / "correlation_report.md")
-    if figures:
-        plot_correlation(cor, rep, out)
+    # staged and locked as a run's results: a second correlation into the same folder is refused, an
+    # interrupted one leaves its staging marked INCOMPLETE, a finished one replaces the folder whole
+    with folder as staged:
+        try:
+            cor.run()
+            rep = build(cor)
+        finally:
+            cor.runner.close()
+        out = staged.path
+        step = float(cor.runner.base.get("experiment.step", cor.scenario.experiment.step))
+        stop = on_step_grid(0.0, cor.op.drive_time + cor.op.duration, step)
+        params = {**cor.runner.base, **cor.final.params, "experiment.stop": stop}
+        write_scenario(copy.deepcopy(cor.scenario), params, out / "correlated_scenario.toml",
+                       f"{cor.scenario_path.stem} correlated with {rec.path.name}")
+        (out / "correlation_report.json").write_text(json_out.dumps(rep, indent=2, default=float))
+        write_markdown(rep, out / "correlation_report.md")
+        if figures:
+            plot_correlation(cor, rep, out)
+        staged.commit(True)
     return rep
 
 
