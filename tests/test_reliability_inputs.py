@@ -47,6 +47,7 @@ def no_instantiation(monkeypatch):
 
     monkeypatch.setattr("cosim.fmi.unit.Unit.instantiate", trap)
     monkeypatch.setattr("cosim.fmi.unit.safe_extract", trap)
+    monkeypatch.setattr("cosim.fmi.archive.safe_extract", trap)
 
 
 def check(path: Path) -> InputError:

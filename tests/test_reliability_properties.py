@@ -186,6 +186,7 @@ def trap(monkeypatch):
 
     monkeypatch.setattr("cosim.fmi.unit.Unit.instantiate", no)
     monkeypatch.setattr("cosim.fmi.unit.safe_extract", no)
+    monkeypatch.setattr("cosim.fmi.archive.safe_extract", no)
 
 
 def _load(text: str | bytes) -> str:

@@ -154,3 +154,41 @@ def test_json_outputs_have_no_infinity_tokens(tmp_path, capsys):
     assert main(["analyze", str(rec), "-o", str(tmp_path / "a"), "--no-figures"]) == 2
     err = capsys.readouterr().err
     assert "big.csv:9: Tz is 1e+300" in err and not (tmp_path / "a").exists()
+
+
+def test_an_fmu_used_by_two_units_is_extracted_once_per_run(all_fmus, sandbox):
+    """Two units of one FMU file share one checked extraction, removed with the last of them; each
+    instance keeps its own parameters and state (FMI: instances of one FMU are independent)."""
+    import numpy as np
+
+    from cosim.engine.master import Master
+    from cosim.model.scenario import load_scenario
+    from cosim.model.system import System
+
+    ring = all_fmus / "SlipRing.fmu"
+    p = sandbox.parent / "two.toml"
+    p.write_text(f"""
+[experiment]
+stop = 0.02
+step = 1.0e-4
+[record]
+variables = ["a.friction_torque", "b.friction_torque"]
+[units.a]
+fmu = "{ring}"
+[units.a.parameters]
+noise_rms = 0.01
+[units.b]
+fmu = "{ring}"
+[units.b.parameters]
+noise_rms = 0.0
+""")
+    system = System(load_scenario(p))
+    master = Master(system, progress=False)
+    master.start()
+    folders = {system.units[n]._dir for n in ("a", "b")}
+    assert len(folders) == 1 and list(sandbox.iterdir()) == [next(iter(folders))]
+    res = master.run()
+    assert res.completed
+    assert list(sandbox.iterdir()) == []  # removed with the last unit
+    a, b = res.column("a.friction_torque"), res.column("b.friction_torque")
+    assert np.std(a[1:]) > 1e-3 and np.all(b == 0.0)  # brush noise in a only: two instances, not one

@@ -239,3 +239,34 @@ def _extract(fmu: Path, infos: list[zipfile.ZipInfo], target: Path) -> None:
                                          file=str(fmu))
                     out.write(chunk)
             os.chmod(dest, 0o700 if rel.startswith("binaries/") else 0o600)
+
+
+class SharedExtraction:
+    """One checked extraction per FMU file for every unit of a run that uses it (``Unit.extract`` and
+    ``Unit.release``): an FMU used by several units (two slip rings, a motor per axis) is checked
+    and extracted once, and its folder is removed with its last user.  FMI 2.0 and 3.0 let several
+    instances share one extracted FMU unless it declares ``canBeInstantiatedOnlyOncePerProcess``.
+    """
+
+    def __init__(self, extract=None):
+        self._extract = extract if extract is not None else safe_extract
+        self._folders: dict[Path, Path] = {}
+        self._users: dict[Path, int] = {}
+
+    def extract(self, fmu: Path) -> Path:
+        key = Path(fmu).resolve()
+        if key not in self._folders:
+            self._folders[key] = self._extract(fmu)
+            self._users[key] = 0
+        self._users[key] += 1
+        return self._folders[key]
+
+    def release(self, folder: Path) -> None:
+        key = next((k for k, f in self._folders.items() if f == folder), None)
+        if key is None:  # not one of ours (a caller set another extraction): remove it as the unit would
+            shutil.rmtree(folder, ignore_errors=True)
+            return
+        self._users[key] -= 1
+        if self._users[key] <= 0:
+            shutil.rmtree(self._folders.pop(key), ignore_errors=True)
+            del self._users[key]

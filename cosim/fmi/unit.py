@@ -129,6 +129,10 @@ def raw_function(fn, keep_gil: bool = False):
     return f
 
 
+def _remove_folder(folder: Path) -> None:
+    shutil.rmtree(folder, ignore_errors=True)
+
+
 class Unit:
     """One co-simulation FMU instance (FMI 2.0 or 3.0).
 
@@ -142,6 +146,8 @@ class Unit:
         self.name = name
         self.path = Path(fmu)
         self.extract = extract if extract is not None else safe_extract
+        # what frees the extraction folder when the unit is freed (a shared extraction counts its users)
+        self.release: Callable[[Path], None] = _remove_folder
         self._dir: Path | None = None
         self._fmu = None
         self.python_slave = False  # a pythonfmu FMU (its binary runs a Python slave in this process)
@@ -522,7 +528,7 @@ class Unit:
             self._instantiated = False
         _SINKS.pop(self._env, None)
         if self._dir is not None:
-            shutil.rmtree(self._dir, ignore_errors=True)
+            self.release(self._dir)
             self._dir = None
 
     def __del__(self):

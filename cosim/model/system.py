@@ -18,7 +18,7 @@ import difflib
 from pathlib import Path
 
 from cosim.errors import InputError
-from cosim.fmi.archive import file_sha256
+from cosim.fmi.archive import SharedExtraction, file_sha256
 from cosim.fmi.unit import Unit
 from cosim.model.ports import (
     CONVENTION,
@@ -44,6 +44,7 @@ class System:
         self.scenario = scenario
         self.file = str(scenario.path)
         self.units: dict[str, Unit] = {}
+        shared = SharedExtraction()  # an FMU used by several units is extracted once per run
         for name, spec in scenario.units.items():
             if not spec.fmu.is_file():
                 raise InputError(f"units.{name}: FMU {spec.fmu} not found"
@@ -54,7 +55,8 @@ class System:
                                  "refused (an FMU runs code; pin the new file's hash if it is meant)",
                                  file=self.file, line=scenario.line_of("units", name, "sha256"))
             try:
-                self.units[name] = Unit(name, spec.fmu)
+                self.units[name] = unit = Unit(name, spec.fmu, extract=shared.extract)
+                unit.release = shared.release
             except InputError as exc:
                 raise InputError(f"units.{name}: {exc}", file=self.file,
                                  line=scenario.line_of("units", name, "fmu")) from None
