@@ -234,6 +234,12 @@ def cmd_doe(args) -> int:
                 print(f"  {ch} {band}: levels span {entry['level_range_db']:.1f} dB; most sensitive to "
                       f"{top['parameter']} (SRC {top['src']:+.2f}, main effect {top['main_effect_db']:.1f}"
                       + (f" +- {ci:.1f}" if ci is not None else "") + f" dB{fit})")
+    rings = res.ringing
+    if rings.get("runs_with_warnings"):
+        bands = ", ".join(f"{b} in {n}" for b, n in rings["bands"].items())
+        print(f"  warning: the analysed window rings in {len(rings['runs_with_warnings'])} of {rings['runs_checked']} "
+              f"runs ({bands}; runs/NNNN/report.json analysis.meta.warnings): start in equilibrium "
+              f"(experiment.initial_state = \"steady\") or analyse later (analysis.settle_time)")
     if res.interrupted:
         print(f"error: interrupted; finished runs are in {res.out_dir}, continue with --resume", file=sys.stderr)
         return 130

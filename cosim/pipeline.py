@@ -100,6 +100,7 @@ def analyse(result, settings: tuple, *, spectra: bool = False) -> Analysis:
     InputError
         When the run recorded no load channel, or too few samples after the settle time.
     """
+    from cosim.analysis.ringing import stationarity
     from cosim.analysis.spectra import analyze, channel_results, strip_spectra, uniform_channels
 
     bands, requirement, settle, wanted = settings
@@ -118,7 +119,10 @@ def analyse(result, settings: tuple, *, spectra: bool = False) -> Analysis:
             f_a, a = r["_spectra"][0], r["_spectra"][1]
             sel = f_a <= f_max if f_max else slice(None)
             kept[ch] = (np.asarray(f_a[sel], dtype=np.float64), np.asarray(a[sel], dtype=np.float32))
-    return Analysis(strip_spectra(full), kept)
+    report = strip_spectra(full)
+    # the ringing check of the analysed window, as cosim run's report.json has it (meta.warnings)
+    report["meta"].update(stationarity(time_, channels, bands, full["meta"]["settle_time_s"]))
+    return Analysis(report, kept)
 
 
 def stopped_early(result, stop: float | None = None) -> str | None:

@@ -10,7 +10,7 @@ import numpy as np
 from cosim.analysis import json_out
 from cosim.analysis.records import LOAD_CHANNELS
 from cosim.analysis.requirements import load_requirement
-from cosim.analysis.ringing import ringing
+from cosim.analysis.ringing import stationarity
 from cosim.analysis.spectra import (
     DEFAULT_BANDS,
     analyze,
@@ -83,11 +83,9 @@ def write_analysis(time: np.ndarray, channels: dict[str, np.ndarray], out_dir: P
                          bands=bands, namer=order_namer(drive, r["frequency_resolution_hz"]), on_figure=on_figure)
     clean = strip_spectra(res)
     # stationarity of the analysed window (cosim.analysis.ringing): in report.json and on the console
-    rings = ringing(time, channels, bands, res["meta"]["settle_time_s"])
-    clean["meta"]["ringing"] = rings
-    clean["meta"]["warnings"] = [r["message"] for r in rings]
-    for r in rings:
-        print(f"warning: {r['message']}", file=sys.stderr)
+    clean["meta"].update(stationarity(time, channels, bands, res["meta"]["settle_time_s"]))
+    for message in clean["meta"]["warnings"]:
+        print(f"warning: {message}", file=sys.stderr)
     if extra:
         clean = {**extra, "analysis": clean}
     (out_dir / name).write_text(json_out.dumps(clean, indent=2, default=_json_default))

@@ -109,3 +109,20 @@ def ringing(time: np.ndarray, channels: dict[str, np.ndarray], bands, settle_tim
                                 f"(analysis.settle_time)"),
                 })
     return out
+
+
+def stationarity(time: np.ndarray, channels: dict[str, np.ndarray], bands, settle_time: float = 0.0) -> dict:
+    """The report's stationarity entries of an analysed window: ``{"ringing": [...], "warnings": [...]}``.
+
+    ``ringing`` is :func:`ringing` (one dict per flagged band), ``warnings`` its messages; both go in
+    the analysis ``meta`` of ``cosim run`` (``report.json``) and of every DoE run alike.
+
+    Parameters
+    ----------
+    time : uniform sample times (s).
+    channels : channel name -> samples (N or N.m).
+    bands : ``[(f_lo, f_hi), ...]`` in Hz.
+    settle_time : s from the first sample left out, as in the analysis (its ``meta.settle_time_s``).
+    """
+    rings = ringing(time, channels, bands, settle_time)
+    return {"ringing": rings, "warnings": [r["message"] for r in rings]}

@@ -78,6 +78,29 @@ def read_run(out: Path, run_id: int) -> dict | None:
             "wall_time_s": status.get("wall_time_s")}
 
 
+def ringing_runs(results: dict[int, dict]) -> dict:
+    """The runs whose analysed window is not stationary (``summary.json`` ``ringing``).
+
+    Reads each finished run's ``report.json`` ``analysis.meta.warnings`` (the ringing check,
+    :mod:`cosim.analysis.ringing`).  Returns ``runs_checked`` (runs whose report carries the check:
+    a run written before it existed does not), ``runs_with_warnings`` (run ids), ``warnings`` (how
+    many band warnings in all) and ``bands`` (``"CH LO-HIHz"`` -> how many runs flag that band).
+    """
+    checked, flagged, total, bands = 0, [], 0, {}
+    for i in sorted(results):
+        meta = (((results[i].get("report") or {}).get("analysis") or {}).get("meta") or {})
+        if "ringing" not in meta:
+            continue
+        checked += 1
+        if meta["ringing"]:
+            flagged.append(i)
+            total += len(meta["ringing"])
+        for r in meta["ringing"]:
+            key = f"{r['channel']} {band_label(r['f_lo'], r['f_hi'])}"
+            bands[key] = bands.get(key, 0) + 1
+    return {"runs_checked": checked, "runs_with_warnings": flagged, "warnings": total, "bands": bands}
+
+
 def band_label(lo: float, hi: float) -> str:
     """``"10-100Hz"`` (column and figure names; Hz)."""
     return f"{lo:g}-{hi:g}Hz"

@@ -20,7 +20,16 @@ from pathlib import Path
 from cosim.doe.design import run_count
 from cosim.doe.executors import Executor, TaskFailure, make_executor
 from cosim.doe.figures import write_figures
-from cosim.doe.outputs import json_default, layout, read_run, summary_rows, write_json, write_run, write_summary
+from cosim.doe.outputs import (
+    json_default,
+    layout,
+    read_run,
+    ringing_runs,
+    summary_rows,
+    write_json,
+    write_run,
+    write_summary,
+)
 from cosim.doe.plan import DoePlan, execute_run, failed_result, fmu_files, make_tasks, plan_doe
 from cosim.doe.sensitivity import sensitivity
 from cosim.doe.spec import load_doe
@@ -76,6 +85,7 @@ class DoeOutcome:
     sensitivity: dict
     figures: list[Path]
     interrupted: bool = False
+    ringing: dict = dataclasses.field(default_factory=dict)  # outputs.ringing_runs: non-stationary windows
 
 
 def run_doe(doe: str | Path, out_dir: str | Path, options: DoeOptions | None = None, **changes) -> DoeOutcome:
@@ -242,6 +252,7 @@ def _sweep(plan: DoePlan, out: Path, design_path: Path, t0: float, opts: DoeOpti
     n_ok = sum(1 for r in rows if r["status"] == "ok")
     n_failed = sum(1 for r in rows if r["status"] != "ok")
     wall = time.perf_counter() - t0
+    rings = ringing_runs(results)
     write_json(out / "summary.json", {
         "title": plan.spec.title, "doe": str(plan.spec.path), "design": plan.spec.design, "runs": len(plan.runs),
         "done": len(rows), "ok": n_ok, "failed": n_failed, "failed_runs": [
@@ -249,6 +260,6 @@ def _sweep(plan: DoePlan, out: Path, design_path: Path, t0: float, opts: DoeOpti
         "ran_now": len(ran), "skipped": len(skipped), "wall_time_s": wall,
         "executor": executor.description, "interrupted": interrupted,
         "sensitivity": {k: sens[k] for k in ("status", "reason", "runs", "runs_planned", "main_effects")},
-        "figures": [str(p.relative_to(out)) for p in figs]})
+        "ringing": rings, "figures": [str(p.relative_to(out)) for p in figs]})
     return DoeOutcome(out, len(plan.runs), sorted(ran), skipped, n_ok, n_failed, wall, summary, sens, figs,
-                      interrupted)
+                      interrupted, rings)
