@@ -109,6 +109,7 @@ def analyse(result, settings: tuple, *, spectra: bool = False) -> Analysis:
     InputError
         When the run recorded no load channel, or too few samples after the settle time.
     """
+    from cosim.analysis.ringing import stationarity
     from cosim.analysis.spectra import analyze, channel_results, strip_spectra, uniform_channels
 
     bands, requirement, settle, wanted = settings
@@ -118,8 +119,8 @@ def analyse(result, settings: tuple, *, spectra: bool = False) -> Analysis:
     time_, channels = uniform_channels(result.time, channels)  # variable step (ECCO): resample
     # a run not longer than twice its settle time is analysed over its second half and its verdicts
     # are "not evaluated" (cosim.analysis.spectra.analyze); so are those of a run that stopped early
-    full = analyze(time_, channels, bands, requirement, settle, stopped_early(result),
-                   units=channel_units(result, channels))
+    units = channel_units(result, channels)
+    full = analyze(time_, channels, bands, requirement, settle, stopped_early(result), units=units)
     kept = None
     if spectra:
         f_max = max(hi for _, hi in bands) if bands else None
@@ -128,7 +129,10 @@ def analyse(result, settings: tuple, *, spectra: bool = False) -> Analysis:
             f_a, a = r["_spectra"][0], r["_spectra"][1]
             sel = f_a <= f_max if f_max else slice(None)
             kept[ch] = (np.asarray(f_a[sel], dtype=np.float64), np.asarray(a[sel], dtype=np.float32))
-    return Analysis(strip_spectra(full), kept)
+    report = strip_spectra(full)
+    # the ringing check of the analysed window, as cosim run's report.json has it (meta.warnings)
+    report["meta"].update(stationarity(time_, channels, bands, full["meta"]["settle_time_s"], units=units))
+    return Analysis(report, kept)
 
 
 def stopped_early(result, stop: float | None = None) -> str | None:
