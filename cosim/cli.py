@@ -36,7 +36,7 @@ def _overrides(args, options: tuple[str, ...] = ("stop", "step", "algorithm")) -
         value = getattr(args, key, None)
         if value is not None:
             values[f"experiment.{key}"] = value
-            given[f"experiment.{key}"] = f"--{key} {value}"
+            given[f"experiment.{key}"] = f"--{key.replace('_', '-')} {value}"
     return values, given
 
 
