@@ -79,7 +79,9 @@ def cmd_run(args) -> int:
     finally:
         sc.close()
     result, report, out = done.result, done.report, done.folder
-    print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall, "
+    streamed = result.metadata.get("stream_write_s")
+    writing = f" (of which {streamed:.1f} s writing results.csv as it goes)" if streamed else ""
+    print(f"{sc.path.name}: {result.steps} steps, {result.wall_time:.1f} s wall{writing}, "
           f"{(result.time[-1] - result.time[0]) / max(result.wall_time, 1e-9):.2f} x real time -> {out}")
     for ch, r in report.get("analysis", {}).items():
         if ch == "meta":

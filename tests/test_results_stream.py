@@ -64,3 +64,19 @@ def test_sigkill_leaves_the_flushed_rows_marked_incomplete(all_fmus, tmp_path):
     assert rows.shape[1] == len(header) and np.all(np.isfinite(rows))
     assert np.allclose(np.diff(rows[:, 0]), 1e-4)  # whole rows, from t = 0, none missing
     assert rows[0, 0] == 0.0
+
+
+def test_real_time_runs_do_not_stream(all_fmus, tmp_path):
+    """Writing a second of rows takes a fifth of a second: in real time that would miss every deadline
+    of it, so a paced run writes its results at the end (cosim/engine/execution.py)."""
+    sc = load_with_fmus("breadboard.toml", all_fmus, {"experiment.stop": 0.05, "experiment.real_time": 20.0})
+    sink = CsvStream(tmp_path / "streamed.csv")
+    master = Master(System(sc), progress=False, sink=sink)
+    master.stream_interval_s = 0.0
+    try:
+        result = master.run()
+    finally:
+        master.free()
+    assert result.completed and "real_time" in result.metadata
+    assert sink.rows_written == 0 and not (tmp_path / "streamed.csv").exists()
+    assert "stream_write_s" not in result.metadata

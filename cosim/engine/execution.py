@@ -260,8 +260,10 @@ class Execution:
             every = 1 if variable else steps_per_deadline(exp.step)
             pacer = RealTimePacer(exp.real_time, every, cap if variable else n_steps // every + 1)
         col_units = self.column_units(columns + bond_cols, bonds.bonds)
+        # the rows stream to the sink as they are recorded; not in real time, where writing a second of
+        # rows (~0.2 s for the flight chain) would miss every deadline of that time: written at the end
         stream = Stream(self.sink, recorder, columns + bond_cols, col_units, BLOCK, self.stream_interval_s,
-                        ledger=ledger if bonds.n else None) if self.sink is not None else None
+                        ledger=ledger if bonds.n else None) if self.sink is not None and pacer is None else None
         observers = [recorder] + ([ledger] if bonds.n else []) + ([stream] if stream is not None else []) \
             + ([progress] if progress is not None else []) + self._observers + ([pacer] if pacer is not None else [])
         alg.initialize()
@@ -297,7 +299,8 @@ class Execution:
         return RunResult(times, columns + bond_cols, data, completed, stop_reason, error, state.k, alg.rejected,
                          alg.iterations, _time.perf_counter() - t_wall, bonds.summary(),
                          {**self.system.describe(), "step_loop": self.step_loop,
-                          **({"real_time": pacer.summary()} if pacer is not None else {})}, col_units)
+                          **({"real_time": pacer.summary()} if pacer is not None else {}),
+                          **({"stream_write_s": stream.write_s} if stream is not None else {})}, col_units)
 
     def column_units(self, columns: list[str], bonds) -> dict[str, str]:
         """The unit of each recorded column as its FMU declares it (columns without one are left out);

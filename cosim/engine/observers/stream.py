@@ -51,6 +51,7 @@ class Stream:
         self.every = max(int(every), 1)
         self.interval_s = interval_s
         self.sent = 0
+        self.write_s = 0.0  # wall time spent handing rows to the sink (formatting and writing), s
         self._last = 0.0
 
     def simulation_initialized(self, t0: float) -> None:
@@ -71,7 +72,9 @@ class Stream:
         r = self.recorder
         n = r.n if self.ledger is None else min(r.n, self.ledger.final)
         if n > self.sent:
+            t0 = time.perf_counter()
             self.sink.rows(r.times[self.sent:n], r.data[self.sent:n])
+            self.write_s += time.perf_counter() - t0
             self.sent = n
 
     def simulation_finished(self) -> None:
