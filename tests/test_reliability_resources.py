@@ -192,3 +192,19 @@ noise_rms = 0.0
     assert list(sandbox.iterdir()) == []  # removed with the last unit
     a, b = res.column("a.friction_torque"), res.column("b.friction_torque")
     assert np.std(a[1:]) > 1e-3 and np.all(b == 0.0)  # brush noise in a only: two instances, not one
+
+
+def test_results_that_cannot_fit_in_memory_are_refused_before_the_run(all_fmus, tmp_path, capsys):
+    """9e9 steps passed the step-count check and died with MemoryError (67 GiB) after the units had
+    started; now the recorded rows x columns are estimated first."""
+    toml = ROOT / "scenarios" / "breadboard.toml"
+    out = tmp_path / "o"
+    assert main(["run", str(toml), "-o", str(out), "--stop", "900000", "--fmu-dir", str(all_fmus),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "the recorded results would take" in err and "GiB" in err and "record.decimation" in err
+    assert not out.exists() and list(sandbox_free(tmp_path)) == []
+
+
+def sandbox_free(tmp_path: Path):
+    return [p for p in tmp_path.iterdir() if p.name.startswith("o.")]

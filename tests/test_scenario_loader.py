@@ -167,6 +167,8 @@ def test_algebraic_loop_is_reported(tmp_path, all_fmus):
     """
     err = error_of(write(tmp_path, text))
     assert "algebraic loop" in str(err) and "a" in str(err) and "b" in str(err)
+    # it used to advise the iterative algorithm, which refuses the same scenario
+    assert "use the iterative algorithm" not in str(err) and "under every algorithm" in str(err)
 
 
 def test_find_line_locates_nested_keys():
