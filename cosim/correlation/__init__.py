@@ -83,8 +83,12 @@ def evaluate_scenario(record_path: str | Path, scenario: str | Path, fmu_dir: st
             if delay is not None:
                 cor.delay = delay
             ev = cor.evaluate({}, align=delay is None)
-            delay = cor.delay
+            delay = ev.delay  # the nominal's alignment, kept for the model under test (evaluate leaves cor.delay)
             out[key] = errors(cor, ev, sorted(cor.strong_lines("full", count=20)))
+            if key == "after":  # what the model still misses, for a campaign's fixed-tone / order test
+                out["residual_lines"] = cor.residual_lines(ev, part="full")
+                out["f_e_hz"] = cor.drive.f_e
+                out["line_tolerance_hz"] = cor.s.line_tol_bins * cor.win["full"].bin_hz
         finally:
             cor.runner.close()
     out["record"] = rec.path.name

@@ -54,7 +54,7 @@ def validate(model: str | Path, records: list[str | Path], out_dir: str | Path, 
                  f"{ev['after'][ch]['log_spectral_distance_db']:.2f} dB, NRMSE {ev['before'][ch]['nrmse']:.3f} -> "
                  f"{ev['after'][ch]['nrmse']:.3f}")
     report = {"model": str(model), "baseline": str(baseline) if baseline else "nominal model of each record",
-              "records": per, "joint": joint(per)}
+              "records": per, "joint": joint(per), "missed_lines": campaign_lines(per)}
     out.mkdir(parents=True, exist_ok=True)
     (out / "validation_report.json").write_text(json_out.dumps(report, indent=2))
     (out / "validation_report.md").write_text(markdown(report))
@@ -80,6 +80,52 @@ def joint(per: list[dict]) -> dict:
     return out
 
 
+def campaign_lines(per: list[dict]) -> list[dict]:
+    """The lines the model misses, followed across the records (a test campaign at several operating
+    points of one hardware).
+
+    A line the model misses in several records at the same frequency while their electrical
+    frequencies differ is a **fixed** tone (the facility or a structure: nothing of the drive); one
+    at the same multiple of each record's electrical frequency is an **order** (an effect of the
+    drive the model lacks).  Records that share their electrical frequency cannot tell the two
+    apart (``undetermined``); a line seen in one record only is ``single record``.  Two lines match
+    within the larger of the records' line tolerances (flat-top main lobe).
+    """
+    seen: list[tuple[int, dict]] = [(i, ln) for i, ev in enumerate(per) for ln in ev.get("residual_lines", [])]
+    used: set[tuple[int, int]] = set()
+    out = []
+    for a, (i, ln) in enumerate(seen):
+        if (i, a) in used:
+            continue
+        fe_i, tol_i = per[i]["f_e_hz"], per[i]["line_tolerance_hz"]
+        fixed, order = [(i, a, ln)], [(i, a, ln)]
+        for b, (j, other) in enumerate(seen):
+            if j == i or b == a or (j, b) in used:
+                continue
+            tol = max(tol_i, per[j]["line_tolerance_hz"])
+            if abs(other["freq_hz"] - ln["freq_hz"]) <= tol and all(k != j for k, _, _ in fixed):
+                fixed.append((j, b, other))
+            ratio = per[j]["f_e_hz"] / fe_i
+            if abs(other["freq_hz"] - ln["freq_hz"] * ratio) <= tol and all(k != j for k, _, _ in order):
+                order.append((j, b, other))
+        distinct = len({round(per[k]["f_e_hz"], 9) for k, _, _ in fixed}) > 1
+        if len(fixed) > 1 and distinct and len(fixed) >= len(order):
+            kind, group = "fixed", fixed
+        elif len(order) > 1 and len({round(per[k]["f_e_hz"], 9) for k, _, _ in order}) > 1:
+            kind, group = "order", order
+        elif len(fixed) > 1:
+            kind, group = "undetermined (same electrical frequency)", fixed
+        else:
+            kind, group = "single record", fixed
+        for k, c, _ in group:
+            used.add((k, c))
+        out.append({"kind": kind, "freq_hz": [float(x["freq_hz"]) for _, _, x in group],
+                    "order_of_f_e": [float(x["freq_hz"] / per[k]["f_e_hz"]) for k, _, x in group],
+                    "records": [per[k]["record"] for k, _, _ in group],
+                    "amplitude": [float(x["amplitude"]) for _, _, x in group]})
+    return out
+
+
 def markdown(report: dict) -> str:
     lines = [f"# Validation of `{Path(report['model']).name}`", "",
              f"Compared with: {report['baseline']}. Nothing was refitted: each record at its own operating point.",
@@ -97,6 +143,16 @@ def markdown(report: dict) -> str:
         lines.append(f"| {ch} | {j['records']} | {j['log_spectral_distance_db_before']:.2f} -> "
                      f"{j['log_spectral_distance_db_after']:.2f} | {j['log_spectral_distance_db_improved_on']} | "
                      f"{j['nrmse_before']:.3f} -> {j['nrmse_after']:.3f} | {j['nrmse_improved_on']} |")
+    missed = report.get("missed_lines") or []
+    if missed:
+        lines += ["", "## Lines the model misses, across the records", "",
+                  "A fixed tone (same frequency at different drive speeds) is the facility or a structure; an "
+                  "order (same multiple of f_e) is an effect of the drive the model lacks.", "",
+                  "| kind | frequency (Hz) | order of f_e | records | amplitude (N.m) |", "|---|---|---|---|---|"]
+        for m in missed:
+            lines.append(f"| {m['kind']} | {', '.join(f'{f:.3f}' for f in m['freq_hz'])} | "
+                         f"{', '.join(f'{o:.2f}' for o in m['order_of_f_e'])} | {', '.join(m['records'])} | "
+                         f"{', '.join(f'{a:.3g}' for a in m['amplitude'])} |")
     lines += ["", "## Lines of each record (primary channel)", ""]
     for ev in report["records"]:
         ch = next(iter(ev["after"]))
