@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,15 @@ def all_fmus(build_fmu, fmu_dir) -> Path:
     for cls in build_fmus.UNITS.values():
         build_fmu(cls)
     return fmu_dir
+
+
+@pytest.fixture
+def sandbox(tmp_path, monkeypatch) -> Path:
+    """A folder that receives every temporary folder (extraction included) of the test."""
+    box = tmp_path / "tmp"
+    box.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(box))
+    return box
 
 
 def load_with_fmus(scenario: str | Path, fmu_dir: Path, overrides: dict | None = None):

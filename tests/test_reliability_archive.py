@@ -10,7 +10,6 @@ import os
 import stat
 import subprocess
 import sys
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -33,15 +32,6 @@ from cosim.fmi.unit import Unit
 @pytest.fixture(scope="module")
 def ring(build_fmu) -> Path:
     return build_fmu("SlipRing")
-
-
-@pytest.fixture
-def sandbox(tmp_path, monkeypatch) -> Path:
-    """A folder that receives every temporary folder (extraction included) of the test."""
-    box = tmp_path / "tmp"
-    box.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(box))
-    return box
 
 
 def refused(fmu: Path, *phrases: str) -> str:

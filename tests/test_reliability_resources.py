@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 import pickle
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -24,15 +23,6 @@ from cosim.fmi import archive as fmu_archive
 from cosim.interop.ssp import load_ssp
 from cosim.interop.ssp_export import export_ssp
 from cosim.model.scenario import on_step_grid
-
-
-@pytest.fixture
-def sandbox(tmp_path, monkeypatch) -> Path:
-    """A folder that receives every temporary folder of the test."""
-    box = tmp_path / "tmp"
-    box.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(box))
-    return box
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -12,23 +11,10 @@ import numpy as np
 from cosim.analysis.records import CHANNEL_UNITS
 from cosim.analysis.spectra import amplitude_spectrum
 from cosim.model.scenario import Scenario
+from cosim.model.toml_write import toml_value
 
 if TYPE_CHECKING:
     from cosim.correlation.loop import Correlator
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} to TOML")
 
 
 def write_scenario(sc: Scenario, params: dict[str, object], path: Path, title: str) -> Path:
@@ -36,7 +22,7 @@ def write_scenario(sc: Scenario, params: dict[str, object], path: Path, title: s
     path = Path(path)
     base = path.parent
     exp = sc.experiment
-    lines = [f"# {title}", f"title = {_toml_value(title)}", "", "[experiment]"]
+    lines = [f"# {title}", f"title = {toml_value(title)}", "", "[experiment]"]
     values = {k: getattr(exp, k) for k in ("start", "stop", "step", "algorithm", "extrapolation")}
     if exp.order:
         values["order"] = exp.order
@@ -47,27 +33,27 @@ def write_scenario(sc: Scenario, params: dict[str, object], path: Path, title: s
             values[name] = v
         else:
             merged[unit][name] = v
-    lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    lines += [f"{k} = {toml_value(v)}" for k, v in values.items()]
     for n, u in sc.units.items():
-        lines += ["", f"[units.{n}]", f"fmu = {_toml_value(os.path.relpath(u.fmu, base))}"]
+        lines += ["", f"[units.{n}]", f"fmu = {toml_value(os.path.relpath(u.fmu, base))}"]
         if merged[n]:
             lines.append(f"[units.{n}.parameters]")
             for k, v in merged[n].items():
-                lines.append(f"{k} = {_toml_value(v)}")
+                lines.append(f"{k} = {toml_value(v)}")
     for c in sc.connections:
         lines += ["", "[[connections]]", f"from = \"{c.src_unit}.{c.src_var}\"", f"to = \"{c.dst_unit}.{c.dst_var}\""]
         if c.factor != 1.0:
-            lines.append(f"factor = {_toml_value(c.factor)}")
+            lines.append(f"factor = {toml_value(c.factor)}")
         if c.offset != 0.0:
-            lines.append(f"offset = {_toml_value(c.offset)}")
+            lines.append(f"offset = {toml_value(c.offset)}")
     if sc.record:
-        lines += ["", "[record]", f"variables = {_toml_value(sc.record)}", f"decimation = {sc.decimation}"]
+        lines += ["", "[record]", f"variables = {toml_value(sc.record)}", f"decimation = {sc.decimation}"]
     if sc.analysis:
         lines += ["", "[analysis]"]
         for k, v in sc.analysis.items():
             if k == "requirement":
                 v = os.path.relpath(sc.path.parent / v, base)
-            lines.append(f"{k} = {_toml_value(v)}")
+            lines.append(f"{k} = {toml_value(v)}")
     path.write_text("\n".join(lines) + "\n")
     return path
 

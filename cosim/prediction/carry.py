@@ -27,6 +27,7 @@ from pathlib import Path
 
 from cosim.errors import InputError
 from cosim.fmi.description import Description, read_description
+from cosim.model.files import read_text_bounded
 from cosim.model.roles import ROLES, role_of, unit_roles
 from cosim.model.scenario import Scenario
 
@@ -150,12 +151,12 @@ def read_correlation(folder: str | Path) -> Correlation:
         raise InputError("correlation folder not found (made by `cosim correlate RECORD.csv -o DIR`)",
                          file=str(folder))
     path = folder / REPORT
-    try:
-        report = json.loads(path.read_text())
-    except FileNotFoundError:
+    if not path.exists():
         raise InputError("no correlation report in this folder (made by `cosim correlate RECORD.csv -o DIR`)",
-                         file=str(path)) from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
+                         file=str(path))
+    try:  # bounded and regular files only, as every input (cosim.model.files)
+        report = json.loads(read_text_bounded(path, "correlation report"))
+    except ValueError as exc:
         raise InputError(f"cannot read the correlation report: {exc}", file=str(path)) from None
     if not isinstance(report, dict):
         raise InputError("the correlation report is not a JSON object", file=str(path))
@@ -163,12 +164,12 @@ def read_correlation(folder: str | Path) -> Correlation:
         if not isinstance(report.get(key), kind):
             raise InputError(f"the correlation report has no {key!r} ({kind.__name__})", file=str(path))
     scen = folder / SCENARIO
-    try:
-        raw = tomllib.loads(scen.read_text())
-    except FileNotFoundError:
+    if not scen.exists():
         raise InputError("no correlated scenario beside the report (the units' roles come from it)",
-                         file=str(scen)) from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+                         file=str(scen))
+    try:
+        raw = tomllib.loads(read_text_bounded(scen, "correlated scenario"))
+    except tomllib.TOMLDecodeError as exc:
         raise InputError(f"cannot read the correlated scenario: {exc}", file=str(scen)) from None
     units = raw.get("units")
     if not isinstance(units, dict) or not units:

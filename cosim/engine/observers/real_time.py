@@ -66,10 +66,10 @@ class RealTimePacer:
         self.worst_lateness = 0.0
         self.wait = 0.0
         self.span = 0.0  # simulated time paced, s
-        self._w0 = self._t0 = self._t = self._wake = 0.0
+        self._w0 = self._t0 = self._wake = 0.0
 
     def simulation_initialized(self, t0: float) -> None:
-        self._t0 = self._t = t0
+        self._t0 = t0
         self._w0 = self._wake = time.perf_counter()
 
     def step_complete(self, k: int, t: float, h: float) -> None:
@@ -86,7 +86,6 @@ class RealTimePacer:
         self.intervals += 1
         self.steps = k
         self.span = t - self._t0
-        self._t = t
         deadline = self._w0 + (t - self._t0) / self.factor
         late = now - deadline
         if late > 0.0:
