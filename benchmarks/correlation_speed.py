@@ -2,6 +2,7 @@
 one ``cosim run`` of the same breadboard for the record's length plus its drive time, in one run.
 
     python benchmarks/correlation_speed.py [--duration 30] [--workers 2] [--out DIR] [--json FILE]
+    python benchmarks/correlation_speed.py --dask 1 2 4 [--duration 10]
 
 The record comes from the test bench's hardware emulator (``cosim.testbench.emulate_record``: physics
 independent of the FMUs, hardware off its datasheet, a phase-current offset of 3 % of the peak
@@ -15,6 +16,11 @@ load:
 - ``correlate``: the correlation in this process with ``--workers`` local worker processes, with the
   model runs and simulated seconds at the end of each phase (baseline, identification, transfer
   error, each round of candidates, verification; from ``Correlator.progress``).
+
+``--dask N ...``: the same correlation on a fresh ``distributed.LocalCluster`` of N worker processes
+(one thread each) per N, through ``Settings.scheduler`` (``cosim correlate --scheduler``), next to
+the local pool of ``--workers`` processes, with each report's effects and their values compared
+to the local one's (the runs are the same, so the reports must be).
 
 The figure of merit is the ratio: "a correlation costs N model runs of wall time" (issue:
 correlation in minutes on a laptop).  Absolute times differ threefold between machines of the same
@@ -82,12 +88,13 @@ def time_model_run(record: Path) -> float:
     return time.perf_counter() - t0
 
 
-def time_correlation(record: Path, workers: int) -> tuple[float, list[dict], dict]:
+def time_correlation(record: Path, workers: int, scheduler: str | None = None) -> tuple[float, list[dict], dict]:
     from cosim.analysis.records import read_record
     from cosim.correlation.loop import Correlator, Settings
     from cosim.correlation.report import build
 
-    cor = Correlator(read_record(record, require_sidecar=True), settings=Settings(workers=workers))
+    cor = Correlator(read_record(record, require_sidecar=True),
+                     settings=Settings(workers=workers, scheduler=scheduler))
     phases: list[dict] = []
 
     def progress(p) -> None:
@@ -107,16 +114,55 @@ def time_correlation(record: Path, workers: int) -> tuple[float, list[dict], dic
     return wall, phases, rep
 
 
+def fitted(rep: dict) -> dict:
+    """``{label: {parameter: value}}`` of a report's added effects and parameter updates."""
+    out = {e["label"]: e["parameters"] for e in rep.get("effects_added", [])}
+    out.update({f"update {u['parameter']}": {u["parameter"]: u["after"]} for u in rep.get("parameter_updates", [])})
+    return out
+
+
+def dask_scaling(record: Path, counts: list[int], workers: int) -> dict:
+    """Wall time of the correlation on a LocalCluster of each worker count, next to the local pool."""
+    from distributed import LocalCluster
+
+    local_wall, _, local_rep = time_correlation(record, workers)
+    rows = [{"executor": f"local pool, {workers} processes", "workers": workers, "start_s": 0.0,
+             "correlate_wall_s": round(local_wall, 2), "model_runs": local_rep["model_runs"], "same_report": True}]
+    for n in counts:
+        t0 = time.perf_counter()
+        with LocalCluster(n_workers=n, processes=True, threads_per_worker=1, dashboard_address=None,
+                          silence_logs=40) as cluster:
+            start = time.perf_counter() - t0
+            wall, _, rep = time_correlation(record, n, cluster.scheduler_address)
+        rows.append({"executor": f"dask LocalCluster, {n} workers", "workers": n, "start_s": round(start, 2),
+                     "correlate_wall_s": round(wall, 2), "model_runs": rep["model_runs"],
+                     "same_report": fitted(rep) == fitted(local_rep)})
+    return {"record_s": None, "effects": fitted(local_rep), "rows": rows}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=30.0, help="record length (s)")
     ap.add_argument("--workers", type=int, default=2, help="local worker processes of the correlation")
     ap.add_argument("--out", help="folder for the record and the run (default: a temporary folder)")
     ap.add_argument("--json", help="write the measurements here as JSON")
+    ap.add_argument("--dask", type=int, nargs="+", metavar="N",
+                    help="instead: the correlation on a dask LocalCluster of each N workers, next to the local pool")
     args = ap.parse_args()
     folder = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="corr_speed_"))
     folder.mkdir(parents=True, exist_ok=True)
     record = make_record(folder, args.duration)
+    if args.dask:
+        out = dask_scaling(record, args.dask, args.workers)
+        out["record_s"] = args.duration
+        print(f"record {args.duration:g} s; effects found (local pool): {out['effects']}")
+        print(f"  {'executor':<34} {'start s':>8} {'correlate s':>12} {'runs':>5}  same report")
+        for r in out["rows"]:
+            print(f"  {r['executor']:<34} {r['start_s']:>8.1f} {r['correlate_wall_s']:>12.1f} {r['model_runs']:>5}  "
+                  f"{r['same_report']}")
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=2))
+        return 0
     run_cli, stop = time_cli_run(record, folder / "run")
     run_model = time_model_run(record)
     corr, phases, rep = time_correlation(record, args.workers)

@@ -50,6 +50,23 @@ def test_complex_lstsq_intervals_cover_the_truth():
     assert abs(hits / n - 0.95) < 3 * sigma + 0.01
 
 
+@pytest.mark.parametrize("eps", [0.05, 0.3, 0.6])
+def test_transfer_path_interval_covers_a_wrong_gain(eps):
+    """A size read through a model gain wrong by a log-normal factor of rms ``eps`` (no noise): the
+    interval covers the true size 95 % of the time, for small and for large gain errors (an additive
+    +-1.96 eps |v| would cover far less at eps = 0.6: it cannot reach a true size 3 times the fit)."""
+    rng = np.random.default_rng(5)
+    true, n = -6.2e-3, 4000
+    fitted = true * np.exp(rng.normal(0.0, eps, n))  # G_true / G_model
+    hits = sum(lo <= true <= hi for lo, hi in (interval(float(v), 0.0, 50, eps) for v in fitted))
+    sigma = math.sqrt(0.95 * 0.05 / n)
+    assert abs(hits / n - 0.95) < 3 * sigma
+    lo, hi = interval(-2.5e-3, 0.0, 50, 0.5)
+    assert lo == pytest.approx(-2.5e-3 * math.exp(0.98)) and hi == pytest.approx(-2.5e-3 * math.exp(-0.98))
+    lo, hi = interval(2.0, 0.1, 1000, 0.0)  # no transfer part: the plain t interval
+    assert (hi - lo) / 2 == pytest.approx(1.962 * 0.1, rel=1e-3)
+
+
 def test_polar_std_matches_monte_carlo():
     rng = np.random.default_rng(4)
     c, s, sd = 0.03, 0.04, 1e-3

@@ -231,5 +231,5 @@ class SlipRingNoise(Effect):
         std = {"noise_rms": rms * rel, "noise_bandwidth": corner * math.log(1.5)}
         logs = {"noise_rms": rel, "noise_bandwidth": math.log(1.5) / 1.96}
         return Fit({**cur.params, f"{unit}.noise_rms": rms, f"{unit}.noise_bandwidth": corner}, values, 2, pred, std,
-                   max(len(lr) - 2, 1), ctx.transfer_eps, {"log": logs})
+                   max(len(lr) - 2, 1), ctx.transfer_eps, {"log": logs, "frequencies": ("noise_bandwidth",)})
 

@@ -114,11 +114,12 @@ class Fit:
             if n not in self.values or not math.isfinite(s):
                 continue
             v = float(self.values[n])
+            # the transfer path's gain error scales what is read through it (a size), not a frequency
+            rel = 0.0 if n in self.data.get("frequencies", ()) else self.rel_model
             if n in self.data.get("log", {}):
-                lo, hi = interval(0.0, self.data["log"][n], self.dof, self.rel_model)
-                out[n] = [v * math.exp(lo), v * math.exp(hi)]
+                out[n] = interval(v, self.data["log"][n], self.dof, rel, log=True)
             else:
-                out[n] = interval(v, float(s), self.dof, 0.0 if n.endswith("_phase") else self.rel_model)
+                out[n] = interval(v, float(s), self.dof, 0.0 if n.endswith("_phase") else rel)
         return out
 
 

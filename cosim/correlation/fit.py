@@ -11,9 +11,9 @@ Intervals (95 %) combine two parts, both stated in the report:
   ``RSS / (n - k)`` and the record's noise variance at the lines (Rayleigh scale of the floor),
   scaled by Student's t quantile for ``n - k`` degrees of freedom;
 - transfer path: the model's gain from the parameter to the measured channel is only as right
-  as the model form.  Its relative error is estimated on the record itself, from the model's
-  error on the strong lines it already predicts (``transfer_error``), and adds in quadrature as
-  ``(eps theta)^2``.
+  as the model form.  Its error is estimated on the record itself, from the model's error on the
+  strong lines it already predicts (``transfer_error``: rms of ``ln(model / measured)``), and
+  bounds the value within a factor ``exp(1.96 eps)`` (:func:`interval`).
 """
 
 from __future__ import annotations
@@ -63,12 +63,44 @@ def complex_lstsq(jac: np.ndarray, resid: np.ndarray, noise: np.ndarray | None =
     return LinearFit(dtheta, cov, dof)
 
 
-def interval(value: float, std: float, dof: int, rel_model: float = 0.0) -> list[float]:
-    """95 % interval ``value +- sqrt((t_{0.975, dof} std)^2 + (1.96 rel_model value)^2)``: Student's t
-    for the statistical part, the normal quantile for the transfer-path part (its own estimate)."""
+def interval(value: float, std: float, dof: int, rel_model: float = 0.0, log: bool = False) -> list[float]:
+    """95 % interval of a fitted value: a statistical part and a transfer-path part.
+
+    Parameters
+    ----------
+    value : fitted value (its SI unit).
+    std : standard deviation of the statistical part: of ``value`` (``log=False``) or of
+        ``ln(value)`` (``log=True``, a value fitted on a log scale).
+    dof : degrees of freedom of the fit's residual (Student's t quantile of the statistical part).
+    rel_model : rms of ``ln(model / measured)`` of the transfer path (:func:`transfer_error`).
+    log : the statistical part is of the logarithm.
+
+    Returns
+    -------
+    list
+        ``[lo, hi]`` in the unit of ``value``.
+
+    Notes
+    -----
+    The size of an effect is read through the model's gain from it to the measured channel: a gain
+    wrong by the factor ``G_model / G_true`` scales the fitted size by ``G_true / G_model``.  With
+    ``ln(G_model / G_true)`` of rms ``rel_model``, the true size lies within a factor
+    ``exp(1.96 rel_model)`` of the fitted one at 95 %: multiplicative, so on a linear scale the side
+    away from zero is the wider (to first order both are ``1.96 rel_model |value|``; at a 50 % gain
+    error the factor is 2.7, which an additive half-width would truncate at zero).  The statistical
+    half-width ``t_{0.975, dof} std`` adds in quadrature on each side.
+    """
     t = float(stats.t.ppf(0.975, max(dof, 1)))
-    half = math.sqrt((t * std) ** 2 + (1.96 * rel_model * value) ** 2)
-    return [float(value - half), float(value + half)]
+    g = 1.96 * rel_model
+    if log:
+        half = math.hypot(t * std, g)
+        return [float(value * math.exp(-half)), float(value * math.exp(half))]
+    a = abs(value)
+    away = math.hypot(t * std, a * math.expm1(g))      # side away from zero: |value| e^g - |value|
+    toward = math.hypot(t * std, -a * math.expm1(-g))  # side toward zero: |value| - |value| e^-g
+    if value >= 0:
+        return [float(value - toward), float(value + away)]
+    return [float(value - away), float(value + toward)]
 
 
 def polar_std(c: float, s: float, cov2: np.ndarray) -> tuple[float, float]:
@@ -83,12 +115,13 @@ def polar_std(c: float, s: float, cov2: np.ndarray) -> tuple[float, float]:
 
 
 def transfer_error(measured: np.ndarray, model: np.ndarray, floor: np.ndarray, lo: float = 0.03,
-                   hi: float = 0.5) -> float:
+                   hi: float = 1.0) -> float:
     """Relative error of the model's transfer path, from the lines it already predicts.
 
     RMS of ``ln(model / measured)`` over the lines where both stand 10 times above the floor
-    (a line the model lacks tells nothing about its transfer), clipped to ``[lo, hi]``; ``lo``
-    when no line qualifies.
+    (a line the model lacks tells nothing about its transfer), clipped to ``[lo, hi]`` (``hi = 1``:
+    the model's lines off by a factor e rms, beyond which a model does not describe the hardware);
+    ``lo`` when no line qualifies.
     """
     ok = (measured > 10 * floor) & (model > 10 * floor)
     if ok.sum() == 0:
