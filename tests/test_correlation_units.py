@@ -219,3 +219,35 @@ def test_identification_intervals_cover_with_model_form_error():
         hits += int(np.sum(np.abs(f.x - truth[:2]) <= half))
         total += 2
     assert hits / total >= 0.90, hits / total
+
+
+def test_marginal_cov_is_the_posterior_of_a_linear_gaussian_model():
+    """Monte Carlo of the posterior mean of ``(x, e)`` with the prior x ~ N(0, prior^2): its error covariance
+    in ``e`` is :func:`marginal_cov` (10 % on 3000 draws), and a hardware column collinear with the effect's
+    (a line on the resonance) widens the effect's variance by the prior, one orthogonal to it does not."""
+    from cosim.correlation.identify import marginal_cov
+
+    rng = np.random.default_rng(7)
+    m = 24
+    jac = rng.normal(size=(m, 2))
+    extra = (0.6 * jac[:, :1] + rng.normal(size=(m, 1))) * 2.0  # correlated with the first parameter
+    dcol = np.linspace(-1.0, 1.0, m)
+    prior = np.array([0.1, 0.3])
+    a = np.column_stack([jac, extra, dcol])
+    pen = np.diag(np.concatenate([1.0 / prior, np.zeros(2)]))
+    errs = []
+    for _ in range(3000):
+        x = rng.normal(0.0, prior)
+        r0 = -(a @ np.concatenate([x, [0.4, 0.2]])) + rng.normal(size=m) * 1.0
+        # posterior mean: least squares with the prior as extra rows (0 for e and the delay)
+        sol, *_ = np.linalg.lstsq(np.vstack([a, pen]), np.concatenate([-r0, np.zeros(4)]), rcond=None)
+        errs.append(sol[2] - 0.4)
+    cov = marginal_cov(jac, extra, dcol, -(a @ np.array([0, 0, 0.4, 0.2])), prior)  # noise-free r0: s^2 = 1
+    assert np.var(errs) == pytest.approx(float(cov[0, 0]), rel=0.1)
+    e = np.ones((m, 1))
+    delay = np.resize([1.0, -1.0], m)  # orthogonal to both columns below
+    along = marginal_cov(np.column_stack([e[:, 0], np.zeros(m)]), e, delay, np.zeros(m), prior)
+    across = marginal_cov(np.column_stack([np.r_[np.ones(m // 2), -np.ones(m // 2)], np.zeros(m)]), e, delay,
+                          np.zeros(m), prior)
+    assert float(along[0, 0]) == pytest.approx(1.0 / m + prior[0] ** 2, rel=1e-3)  # the prior adds in full
+    assert float(across[0, 0]) == pytest.approx(1.0 / m, rel=1e-3)

@@ -183,6 +183,47 @@ def jackknife_var(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tup
     return (n - 1) / n * np.sum((t - t.mean(axis=0)) ** 2, axis=0)
 
 
+def marginal_cov(jac: np.ndarray, extra: np.ndarray, dcol: np.ndarray, r0: np.ndarray, prior: np.ndarray
+                 ) -> np.ndarray:
+    """Covariance of an effect's coordinates with the hardware's parameters marginalised over their prior.
+
+    Linearised Gaussian posterior of ``(x, e, tau)`` for the weighted residuals
+    ``r0 + J x + E e + dcol tau`` (unit variance, scaled by ``s^2 = max(RSS / dof, 1)`` of the
+    unconstrained fit) with the prior ``x ~ N(0, diag(prior^2))``:
+    ``cov = (A^T A / s^2 + diag(prior^-2, 0, 0))^-1``; the block of ``e`` is returned.  A parameter the
+    record does not determine keeps its prior, and its correlation with the effect (a line on the
+    output-body resonance moves with the stiffness) widens the effect's interval by what that prior
+    allows; a parameter the record determines is held by the data.
+
+    Parameters
+    ----------
+    jac : (m, p) weighted Jacobian per unit ln(parameter).
+    extra : (m, q) weighted Jacobian per unit of the effect's coordinates.
+    dcol : (m,) weighted Jacobian of the delay (per ms).
+    r0 : (m,) weighted residuals at the current model.
+    prior : (p,) 1-sigma of each parameter's ln(value) (its physical range, see :func:`prior_sigma`).
+    """
+    a = np.column_stack([jac, extra, dcol])
+    n, k = a.shape
+    p, q = jac.shape[1], extra.shape[1]
+    sol, *_ = np.linalg.lstsq(a, -r0, rcond=None)
+    s2 = max(float(np.sum((r0 + a @ sol) ** 2)) / max(n - k, 1), 1.0)
+    info = a.T @ a / s2
+    info[:p, :p] += np.diag(1.0 / np.asarray(prior) ** 2)
+    try:
+        return np.linalg.inv(info)[p:p + q, p:p + q]
+    except np.linalg.LinAlgError:
+        return np.full((q, q), np.inf)
+
+
+def prior_sigma(param: HardwareParameter, interval: list[float] | None = None) -> float:
+    """1-sigma of ln(value) of a hardware parameter: from its 95 % interval where the record identified it,
+    else uniform over its physical range (``ln(hi / lo) / sqrt(12)``: all that is known is the range)."""
+    if interval is not None and interval[0] > 0:
+        return math.log(interval[1] / interval[0]) / (2 * 1.96)
+    return math.log(param.bounds[1] / param.bounds[0]) / math.sqrt(12.0)
+
+
 def best_delay(q: np.ndarray, lines, w: np.ndarray, span: float = 5e-3, step: float = 1e-5) -> float:
     """Delay (s) that best aligns the phases of the ratios ``q`` (model / record): the grid point of
     ``[-span, span]`` maximising ``sum w^2 cos(arg q - 2 pi f tau)``.  A grid, not a linear fit: a
@@ -269,10 +310,25 @@ class HardwareIdentification:
             return cur, None
         return self._stage(ctx, cur, acc)
 
+    def identified_parameters(self, ctx: Correlator) -> list[HardwareParameter]:
+        """The parameters of :attr:`parameters` whose unit is in the scenario and whose nominal is positive."""
+        return [p for p in self.parameters if p.role in ctx.roles and ctx.nominal(p.role, p.name) > 0]
+
+    def sensitivity_variants(self, ctx: Correlator, params: dict) -> list[dict]:
+        """Parameter sets of the stage's sensitivity runs around ``params``: one step in ln(value) each.
+
+        Known before the baseline run (they depend on the parameters, not on the evidence), so the loop
+        runs them beside it (:meth:`cosim.correlation.loop.Correlator.run`)."""
+        out = []
+        for p in self.identified_parameters(ctx):
+            key = f"{ctx.roles[p.role]}.{p.name}"
+            out.append({**params, key: ctx.value(p.role, p.name, params) * math.exp(p.step)})
+        return out
+
     def _stage(self, ctx: Correlator, cur: Evaluation, acc: Accepted | None
                ) -> tuple[Evaluation, Identification | None]:
         what = "hardware identification" if acc is None else f"joint refit with {acc.proposal.effect.label()}"
-        params = [p for p in self.parameters if p.role in ctx.roles and ctx.nominal(p.role, p.name) > 0]
+        params = self.identified_parameters(ctx)
         lines = self.evidence_lines(ctx, cur)
         if acc is not None:  # the effect's own lines, where the record shows them
             sig = [f for f in acc.proposal.signature if ctx.s.f_min <= f <= ctx.f_hi]
@@ -293,7 +349,7 @@ class HardwareIdentification:
         cur_v = np.array([ctx.value(p.role, p.name, cur.params) for p in params])
         nom = np.array([ctx.nominal(p.role, p.name) for p in params])
         steps = np.array([p.step for p in params])
-        variants = [{**cur.params, k: v * math.exp(st)} for k, v, st in zip(keys, cur_v, steps, strict=True)]
+        variants = self.sensitivity_variants(ctx, cur.params)
         theta, csteps, eff = np.zeros(0), [], None
         if acc is not None:
             eff, prop = acc.proposal.effect, acc.proposal
@@ -309,6 +365,15 @@ class HardwareIdentification:
         # before any effect, a line an undeclared effect moves is an outlier of the transfer (robust loss); in
         # the joint refit the effect's lines are modelled, and the criterion is on the squares it minimises
         loss = "soft_l1" if acc is None else "linear"
+        hw_std: dict = {}
+        if acc is not None:
+            # the effect's size is read through the hardware's transfer: its interval includes what the
+            # parameters the record leaves open allow (marginalised, whether or not any is updated below)
+            known = {n: iv for ident in ctx.identified for n, iv in ident.intervals.items()}
+            prior = np.array([prior_sigma(p, known.get(p.name)) for p in params])
+            _, _, hw_std = eff.from_coordinates(ctx, theta, acc.proposal.fixed,
+                                                marginal_cov(jac, extra, dcol, r0, prior))
+            widen(acc.fit, hw_std)
         base, best = best_subset(jac, r0, dcol, lo, hi, extra, loss)
         # the linearised prediction ranks and gates (its first-order step over +-20 % is rough); the verified
         # criterion, after the chord steps, pays the look-elsewhere term of the subset search too
@@ -396,6 +461,7 @@ class HardwareIdentification:
         if acc is not None:  # the effect now carries the joint fit's values and uncertainty
             f = acc.fit
             f.params, f.values, f.std, f.dof = new, {**f.values, **eff_values}, {**f.std, **eff_std}, best.dof
+            widen(f, hw_std)
         ident = Identification([(params[i].role, params[i].name) for i in sub],
                                {params[i].name: float(nom[i]) for i in sub}, values, intervals, dbic, frac, held,
                                lines, {params[i].name: params[i].why for i in sub})
@@ -412,6 +478,13 @@ class HardwareIdentification:
         e0 = float(np.sum(self.delay_free(self.ratio(ctx, before, lines, part), lines, w)[0] ** 2))
         e1 = float(np.sum(self.delay_free(self.ratio(ctx, after, lines, part), lines, w)[0] ** 2))
         return 1.0 - e1 / e0 if e0 > 0 else 0.0
+
+
+def widen(fit, std: dict) -> None:
+    """Raise each standard deviation of ``fit`` (a :class:`cosim.correlation.effects.Fit`) to ``std``'s where larger."""
+    for n, v in std.items():
+        if math.isfinite(v) and v > fit.std.get(n, 0.0):
+            fit.std[n] = float(v)
 
 
 def _short(values: dict) -> str:

@@ -298,10 +298,14 @@ class Correlator:
             self.say(text)
 
     # --- model runs -----------------------------------------------------------------------------
-    def evaluate(self, params: dict, align: bool = False) -> Evaluation:
+    def evaluate(self, params: dict, align: bool = False, beside: list[dict] = ()) -> Evaluation:
         """A full-length run of ``params`` (the whole record) at the loop's alignment delay, or
-        aligned anew (``align``: the evaluation keeps its own delay; the loop's is not changed)."""
-        res = self.runner.run_many([params], len(self.t_full) / self.fs)[0]
+        aligned anew (``align``: the evaluation keeps its own delay; the loop's is not changed).
+
+        ``beside``: fit-window runs of these parameter sets made in the same batch (cached for a later
+        :meth:`evaluate_many`)."""
+        fit_s = self.fit_n / self.fs
+        res = self.runner.run_many([params], len(self.t_full) / self.fs, [(v, fit_s) for v in beside])[0]
         delay = self.delay
         if align:
             m0 = self.runner.sample(res, self.t_full, 0.0)[self.primary]
@@ -417,7 +421,10 @@ class Correlator:
     def run(self) -> Evaluation:
         """Run the loop; returns the final model's full-length evaluation."""
         s = self.s
-        cur = self.evaluate({}, align=True)
+        # the identification's sensitivity runs do not depend on the baseline: they fill the workers beside it
+        parallel = s.workers > 1 or s.scheduler is not None
+        cur = self.evaluate({}, align=True, beside=HardwareIdentification().sensitivity_variants(self, {})
+                            if s.identify and parallel else [])
         self.delay = cur.delay
         self.baseline = cur
         self.say(f"baseline model aligned with delay {self.delay * 1e3:.3f} ms; fit window "

@@ -84,12 +84,17 @@ class ModelRunner:
         return {"scenario": str(self.scenario_path), "overrides": over, "record": list(self.channels.values()),
                 "fmu_dir": str(self.fmu_dir) if self.fmu_dir else None}
 
-    def run_many(self, variants: list[dict], duration: float) -> list[dict]:
-        """Run (or take from the cache) every variant for ``duration`` s of record."""
+    def run_many(self, variants: list[dict], duration: float, beside: list[tuple[dict, float]] = ()) -> list[dict]:
+        """Run (or take from the cache) every variant for ``duration`` s of record.
+
+        ``beside``: ``(params, duration)`` runs to make in the same batch and cache, for a later call
+        (a single run leaves the other workers idle: the runs the next phase will need fill them)."""
         keys = [self._key(v, duration) for v in variants]
-        uniq = {k: v for k, v in zip(keys, variants, strict=True) if k not in self.cache}
+        todo = [(k, v, duration) for k, v in zip(keys, variants, strict=True)] + \
+            [(self._key(v, d), v, d) for v, d in beside]
+        uniq = {k: (v, d) for k, v, d in todo if k not in self.cache}
         if uniq:
-            jobs = [self._job(v, duration) for v in uniq.values()]
+            jobs = [self._job(v, d) for v, d in uniq.values()]
             if self.scheduler or (self.workers > 1 and len(jobs) > 1):
                 if self._executor is None:
                     self._executor = make_executor(self.workers, self.scheduler)
@@ -103,7 +108,7 @@ class ModelRunner:
                     raise InputError(f"model run failed: {r['error']}")
                 self.cache[k] = self._condition(r)
                 self.runs += 1
-                self.simulated_s += self.op.drive_time + duration
+                self.simulated_s += self.op.drive_time + uniq[k][1]
         return [self.cache[k] for k in keys]
 
     def _condition(self, r: dict) -> dict:
