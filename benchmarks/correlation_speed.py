@@ -88,13 +88,14 @@ def time_model_run(record: Path) -> float:
     return time.perf_counter() - t0
 
 
-def time_correlation(record: Path, workers: int, scheduler: str | None = None) -> tuple[float, list[dict], dict]:
+def time_correlation(record: Path, workers: int, scheduler: str | None = None, prefetch: bool = True
+                     ) -> tuple[float, list[dict], dict]:
     from cosim.analysis.records import read_record
     from cosim.correlation.loop import Correlator, Settings
     from cosim.correlation.report import build
 
     cor = Correlator(read_record(record, require_sidecar=True),
-                     settings=Settings(workers=workers, scheduler=scheduler))
+                     settings=Settings(workers=workers, scheduler=scheduler, prefetch=prefetch))
     phases: list[dict] = []
 
     def progress(p) -> None:
@@ -146,6 +147,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2, help="local worker processes of the correlation")
     ap.add_argument("--out", help="folder for the record and the run (default: a temporary folder)")
     ap.add_argument("--json", help="write the measurements here as JSON")
+    ap.add_argument("--before", action="store_true",
+                    help="also the correlation without the runs beside the baseline (Settings.prefetch=False), first")
     ap.add_argument("--dask", type=int, nargs="+", metavar="N",
                     help="instead: the correlation on a dask LocalCluster of each N workers, next to the local pool")
     args = ap.parse_args()
@@ -165,22 +168,25 @@ def main() -> int:
         return 0
     run_cli, stop = time_cli_run(record, folder / "run")
     run_model = time_model_run(record)
-    corr, phases, rep = time_correlation(record, args.workers)
     out = {"record_s": args.duration, "run_stop_s": stop, "workers": args.workers,
-           "cosim_run_wall_s": round(run_cli, 2), "model_run_wall_s": round(run_model, 2),
-           "correlate_wall_s": round(corr, 2), "ratio_to_cosim_run": round(corr / run_cli, 2),
-           "ratio_to_model_run": round(corr / run_model, 2), "phases": phases,
-           "effects_added": [e.get("effect") or e.get("name") for e in rep.get("effects_added", [])]}
+           "cosim_run_wall_s": round(run_cli, 2), "model_run_wall_s": round(run_model, 2), "correlations": []}
     print(f"record {args.duration:g} s (+ drive {stop - args.duration:.2f} s); correlation with {args.workers} "
           f"worker(s)")
     print(f"  cosim run (new process, no figures): {run_cli:7.1f} s")
     print(f"  model run alone (in process, Tz):    {run_model:7.1f} s")
-    print(f"  cosim correlate:                     {corr:7.1f} s = {corr / run_cli:.1f} cosim runs "
-          f"= {corr / run_model:.1f} model runs")
-    print(f"  {'phase':<42} {'runs':>5} {'elapsed s':>10} {'simulated s':>12}")
-    for p in phases:
-        print(f"  {p['phase']:<42} {p['runs']:>5} {p['elapsed_s']:>10.1f} {p['simulated_s']:>12.1f}")
-    print(f"  effects added: {out['effects_added']}")
+    for prefetch in ((False, True) if args.before else (True,)):
+        corr, phases, rep = time_correlation(record, args.workers, prefetch=prefetch)
+        name = "with the runs beside the baseline" if prefetch else "one phase after the other (before)"
+        out["correlations"].append({
+            "variant": name, "prefetch": prefetch, "correlate_wall_s": round(corr, 2),
+            "ratio_to_cosim_run": round(corr / run_cli, 2), "ratio_to_model_run": round(corr / run_model, 2),
+            "phases": phases, "fitted": fitted(rep)})
+        print(f"  cosim correlate, {name}: {corr:7.1f} s = {corr / run_cli:.1f} cosim runs "
+              f"= {corr / run_model:.1f} model runs")
+        print(f"    {'phase':<42} {'runs':>5} {'elapsed s':>10} {'simulated s':>12}")
+        for p in phases:
+            print(f"    {p['phase']:<42} {p['runs']:>5} {p['elapsed_s']:>10.1f} {p['simulated_s']:>12.1f}")
+        print(f"    fitted: {fitted(rep)}")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0

@@ -67,6 +67,8 @@ class Settings:
     min_phase_coherence : coherence across segments of a locked effect's residual lines.
     bearing : wave-generator bearing geometry (orders a bearing ripple may take).
     identify : identify the hardware's nominal parameters (:mod:`.identify`) before the effect search.
+    prefetch : with parallel workers, make the identification's sensitivity runs beside the baseline run
+        (they do not depend on it); False: one after the other (the loop's results are the same).
     """
 
     alpha: float = 0.01
@@ -84,6 +86,7 @@ class Settings:
     max_verified: int = 6
     bearing: BearingGeometry = field(default_factory=BearingGeometry)
     identify: bool = True
+    prefetch: bool = True
 
 
 @dataclass(frozen=True)
@@ -422,7 +425,7 @@ class Correlator:
         """Run the loop; returns the final model's full-length evaluation."""
         s = self.s
         # the identification's sensitivity runs do not depend on the baseline: they fill the workers beside it
-        parallel = s.workers > 1 or s.scheduler is not None
+        parallel = s.prefetch and (s.workers > 1 or s.scheduler is not None)
         cur = self.evaluate({}, align=True, beside=HardwareIdentification().sensitivity_variants(self, {})
                             if s.identify and parallel else [])
         self.delay = cur.delay
