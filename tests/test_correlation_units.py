@@ -251,3 +251,13 @@ def test_marginal_cov_is_the_posterior_of_a_linear_gaussian_model():
                           np.zeros(m), prior)
     assert float(along[0, 0]) == pytest.approx(1.0 / m + prior[0] ** 2, rel=1e-3)  # the prior adds in full
     assert float(across[0, 0]) == pytest.approx(1.0 / m, rel=1e-3)
+
+
+def test_report_says_when_an_interval_leaves_the_sign_open():
+    from cosim.correlation.outputs import _open_sign
+
+    e = {"intervals": {"offset_coil1": [-0.018, 0.001], "offset_coil2": [0.002, 0.004],
+                       "torque_harmonic_4_phase": [-1.0, 1.0]}}
+    note = _open_sign(e)
+    assert "offset_coil1" in note and "offset_coil2" not in note and "_phase" not in note
+    assert _open_sign({"intervals": {"offset_coil1": [0.001, 0.02]}}) == ""

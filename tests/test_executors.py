@@ -122,3 +122,31 @@ def test_dask_correlation_model_runs_are_bit_identical_to_local(all_fmus):
     for a, b in zip(local, remote, strict=True):
         assert a["time"].tobytes() == b["time"].tobytes()
         assert a["data"]["Tz"].tobytes() == b["data"]["Tz"].tobytes()
+
+
+def test_runs_beside_a_single_run_are_cached_and_identical_to_their_own_batch(all_fmus):
+    """The correlation's baseline run carries the identification's sensitivity runs beside it (other
+    durations): they are counted once, cached, and bit-identical to the same runs made on their own."""
+    from cosim.correlation.operating import OperatingPoint
+    from cosim.correlation.runner import ModelRunner
+
+    op = OperatingPoint(mode="microstep", microsteps=64, peak_current=0.19, step_rate=4.0, direction=1,
+                        temperature=20.0, dummy_inertia=None, drive_time=0.05, fs=2000.0, duration=0.15,
+                        configuration="breadboard")
+    side = {"motor.detent_torque": 0.02}
+
+    def runner(workers: int) -> ModelRunner:
+        return ModelRunner(ROOT / "scenarios" / "breadboard.toml", {}, {"Tz": "loads.Tz"}, op, fmu_dir=all_fmus,
+                           workers=workers)
+
+    r = runner(2)
+    try:
+        r.run_many([{}], 0.15, beside=[(side, 0.1)])
+        assert r.runs == 2 and r.simulated_s == pytest.approx(2 * op.drive_time + 0.25)
+        prefetched = r.run_many([side], 0.1)[0]
+        assert r.runs == 2  # from the cache
+    finally:
+        r.close()
+    alone = runner(1)
+    own = alone.run_many([side], 0.1)[0]
+    assert own["data"]["Tz"].tobytes() == prefetched["data"]["Tz"].tobytes()

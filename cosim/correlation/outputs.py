@@ -62,6 +62,17 @@ def _iv(iv) -> str:
     return "" if not iv else f" [{iv[0]:.3g}, {iv[1]:.3g}]"
 
 
+def _open_sign(effect: dict) -> str:
+    """A note for the sizes whose interval includes zero: the record shows the effect's lines, not the sign
+    of each size (a line on the output-body resonance, where the hardware's stiffness turns its phase)."""
+    open_ = [k for k, iv in effect.get("intervals", {}).items()
+             if iv and iv[0] < 0 < iv[1] and not k.endswith("_phase")]
+    if not open_:
+        return ""
+    return (f" The interval of {', '.join(open_)} includes zero: this record shows the effect's lines but does "
+            "not tell that size from zero nor its sign; a record at another operating point may (`cosim validate`).")
+
+
 def _u(unit: str | None) -> str:
     """`` unit`` after a value (nothing for a value without a declared unit or of unit 1)."""
     return f" {unit}" if unit and unit != "1" else ""
@@ -99,7 +110,8 @@ def write_markdown(rep: dict, path: Path) -> None:
                   + (", " + ", ".join(f"{k} = {v:.4g} (set)" for k, v in e["fixed"].items()) if e["fixed"] else "")
                   + f"; signature {', '.join(f'{x:.4g}' for x in e['signature_hz'])} Hz; explains "
                   f"{100 * e['explained_fraction']:.0f} % of its residual in the fit window, "
-                  f"{100 * e['held_out_fraction']:.0f} % held out (dBIC {e['delta_bic']:+.1f}).")
+                  f"{100 * e['held_out_fraction']:.0f} % held out (dBIC {e['delta_bic']:+.1f})."
+                  + _open_sign(e))
     if not rep["effects_added"]:
         md.append("- none: no candidate paid for its parameters and passed every falsification test.")
     md += ["", "## Parameters corrected (value [95 % interval])", ""]
