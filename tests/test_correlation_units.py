@@ -261,3 +261,11 @@ def test_report_says_when_an_interval_leaves_the_sign_open():
     note = _open_sign(e)
     assert "offset_coil1" in note and "offset_coil2" not in note and "_phase" not in note
     assert _open_sign({"intervals": {"offset_coil1": [0.001, 0.02]}}) == ""
+
+
+def test_intervals_are_cut_to_the_physical_range():
+    from cosim.correlation.report import within_bounds
+
+    iv = within_bounds({"gain_error_coil2": [-0.344, -0.004], "offset_coil1": [-0.01, 0.02]},
+                       {"gain_error_coil2": (-0.2, 0.2)})
+    assert iv == {"gain_error_coil2": [-0.2, -0.004], "offset_coil1": [-0.01, 0.02]}

@@ -109,6 +109,19 @@ def unexplained(cor: Correlator, after: Evaluation) -> list[dict]:
     return out
 
 
+def within_bounds(intervals: dict[str, list[float]], bounds: dict[str, tuple[float, float]]
+                  ) -> dict[str, list[float]]:
+    """Each interval cut to its value's physical range (the effect's bounds, which the fit also obeys): the
+    linearised interval knows nothing of the physics, and a size outside its range is not a candidate."""
+    out = {}
+    for n, (lo, hi) in intervals.items():
+        if n in bounds:
+            b_lo, b_hi = bounds[n]
+            lo, hi = max(lo, b_lo), min(hi, b_hi)
+        out[n] = [float(lo), float(hi)]
+    return out
+
+
 def build(cor: Correlator) -> dict:
     """The report (``correlation_report.json``); runs the final full-length comparison."""
     before, after = cor.baseline, cor.final
@@ -136,7 +149,7 @@ def build(cor: Correlator) -> dict:
     for a in cor.accepted:
         eff, fit = a.proposal.effect, a.fit
         unit = cor.roles[eff.role]
-        iv = fit.intervals()
+        iv = within_bounds(fit.intervals(), eff.bounds(cor))
         if a.proposal.update:
             for name, v in fit.values.items():
                 parameter_updates.append({"unit": unit, "parameter": name,
