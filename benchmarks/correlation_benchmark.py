@@ -99,34 +99,41 @@ def hidden_for(kind: str, rng, ipk: float, step_rate: float) -> tuple[dict, dict
     return {}, {}
 
 
-def plan(seed: int = 2026) -> list[dict]:
+LAWS = ["tanh", "linear_saturated", "stribeck_exp", "karnopp"]
+
+
+def draw_off_nominal(rng, kind: str) -> dict[str, float]:
+    """Factors of the hardware off its datasheet (5-20 % either way); a detent record's detent is the
+    injected one, not a factor."""
+    keys = [k for k in OFF_NOMINAL if k != "motor.detent_torque"] if kind == "detent_torque" else list(OFF_NOMINAL)
+    return {k: float(1.0 + rng.choice([-1, 1]) * rng.uniform(0.05, 0.20)) for k in keys}
+
+
+def draw_choices(rng):
+    """The emulator's modelling choices, each drawn where the datasheet leaves room."""
     from cosim.testbench.emulator import ModellingChoices
 
+    # DAC rounding stays "round": truncation or an offset-binary DAC *is* a phase-current offset
+    # of LSB/2 (0.24 mA), which a correct loop would find on a "clean" record
+    return ModellingChoices(
+        friction_law=str(rng.choice(LAWS)), friction_regularisation=float(rng.choice([3e-4, 1e-3, 3e-3])),
+        dac_full_scale_convention=str(rng.choice(["2^n-1", "2^n"])),
+        damping_law=str(rng.choice(["viscous", "loss_factor"])),
+        integrator=str(rng.choice(["rk4", "rk2"])), rate_hz=float(rng.choice([20000.0, 40000.0])),
+        pi_form=str(rng.choice(["velocity", "positional"])), stribeck_exponent=float(rng.uniform(1.0, 2.0)),
+        anti_alias=str(rng.choice(["causal", "zero_phase"])))
+
+
+def plan(seed: int = 2026) -> list[dict]:
     rng = np.random.default_rng(seed)
-    laws = ["tanh", "linear_saturated", "stribeck_exp", "karnopp"]
     cases = []
     for i, (mode, mu, ipk, rate) in enumerate(OPERATING_POINTS):
         for kind in KINDS + [ROTATING[i]]:
             if mode == "fullstep_voltage" and kind in SADE_EFFECTS:
                 kind = "detent_torque" if kind == "phase_current_offset" else "mount_resonance"
             hidden, mount = hidden_for(kind, rng, ipk, rate)
-            if kind == "detent_torque":
-                off = {k: 1.0 for k in OFF_NOMINAL if k != "motor.detent_torque"}
-            else:
-                off = {k: 1.0 for k in OFF_NOMINAL}
-            for k in off:
-                off[k] = float(1.0 + rng.choice([-1, 1]) * rng.uniform(0.05, 0.20))
-            if kind == "detent_torque":  # the injected detent is the hardware's true one
-                off.pop("motor.detent_torque", None)
-            choices = ModellingChoices(
-                friction_law=str(rng.choice(laws)), friction_regularisation=float(rng.choice([3e-4, 1e-3, 3e-3])),
-                dac_full_scale_convention=str(rng.choice(["2^n-1", "2^n"])),
-                damping_law=str(rng.choice(["viscous", "loss_factor"])),
-                integrator=str(rng.choice(["rk4", "rk2"])), rate_hz=float(rng.choice([20000.0, 40000.0])),
-                pi_form=str(rng.choice(["velocity", "positional"])), stribeck_exponent=float(rng.uniform(1.0, 2.0)),
-                anti_alias=str(rng.choice(["causal", "zero_phase"])))
-            # DAC rounding stays "round": truncation or an offset-binary DAC *is* a phase-current offset
-            # of LSB/2 (0.24 mA), which a correct loop would find on a "clean" record
+            off = draw_off_nominal(rng, kind)
+            choices = draw_choices(rng)
             duration = DURATION.get(kind, 6.0)
             tones = []
             if kind in ("tone", "tone_near_order"):
@@ -170,24 +177,38 @@ def true_hardware(case: dict, parameter: str) -> float | None:
     return NOMINAL[key] * case["off_nominal"].get(key, 1.0)
 
 
-def run_case(case: dict, folder: Path, workers: int, fmu_dir: Path | None = None) -> dict:
-    from cosim.correlation import Settings, correlate
+def emulate_case(case: dict, folder: Path, name: str | None = None) -> Path:
+    """Emulate a case's record into ``folder`` (``name``: the file stem, default ``recNN``); returns the CSV.
+
+    The hardware's brush noise is drawn from ``case["seed"]``, the sensor noise from it and the
+    facility's seed (``case["facility_seed"]``, default the same seed): records of one hardware share
+    the first and differ in the second."""
     from cosim.testbench import Facility, TestPoint
     from cosim.testbench.emulator import ModellingChoices, emulate_record
 
     point = TestPoint(mode=case["mode"], microsteps=case["microsteps"], peak_current=case["peak_current"],
                       step_rate=case["step_rate"], drive_time=case["drive_time"], duration=case["duration"],
                       description=f"benchmark record {case['index']}")
-    fac = Facility(seed=case["seed"], **({"mount_frequency": case["mount"]["mount_frequency"],
-                                          "mount_damping": case["mount"]["mount_damping"]} if case["mount"] else {}))
-    stem = folder / f"rec{case['index']:02d}"
+    fac = Facility(seed=case.get("facility_seed", case["seed"]),
+                   **({"mount_frequency": case["mount"]["mount_frequency"],
+                       "mount_damping": case["mount"]["mount_damping"]} if case["mount"] else {}))
+    return emulate_record(folder / (name or f"rec{case['index']:02d}"), point, hidden=case["hidden"],
+                          off_nominal=case["off_nominal"], facility=fac, choices=ModellingChoices(**case["choices"]),
+                          tones=tuple(tuple(t) for t in case["tones"]), seed=case["seed"])
+
+
+def correlate_record(record: Path, out: Path, workers: int, fmu_dir: Path | None = None) -> dict:
+    """``cosim correlate RECORD -o OUT`` through the library, as the benchmark runs it (no figures)."""
+    from cosim.correlation import Settings, correlate
+
+    return correlate(record, out, settings=Settings(fit_window=0.0, workers=workers), fmu_dir=fmu_dir, figures=False)
+
+
+def run_case(case: dict, folder: Path, workers: int, fmu_dir: Path | None = None) -> dict:
     t0 = time.perf_counter()
-    rec = emulate_record(stem, point, hidden=case["hidden"], off_nominal=case["off_nominal"], facility=fac,
-                         choices=ModellingChoices(**case["choices"]), tones=tuple(tuple(t) for t in case["tones"]),
-                         seed=case["seed"])
+    rec = emulate_case(case, folder)
     t1 = time.perf_counter()
-    rep = correlate(rec, folder / f"rec{case['index']:02d}_out", settings=Settings(fit_window=0.0, workers=workers),
-                    fmu_dir=fmu_dir, figures=False)
+    rep = correlate_record(rec, folder / f"rec{case['index']:02d}_out", workers, fmu_dir)
     return {"report": rep, "emulate_s": t1 - t0, "correlate_s": time.perf_counter() - t1}
 
 
