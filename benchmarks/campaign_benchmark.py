@@ -1,6 +1,7 @@
 """Campaign benchmark: leave-one-record-out on test campaigns of two records of one hardware.
 
     python benchmarks/campaign_benchmark.py [--quick] [--only NAME|INDEX ...] [--out DIR] [--workers 1]
+    python benchmarks/campaign_benchmark.py --table DIR/campaign_benchmark.json
 
 A campaign is one emulated hardware (:mod:`cosim.testbench.emulator`: the same off-nominal factors,
 modelling choices, hidden effects and values, and brush-noise seed) recorded at two operating
@@ -18,7 +19,8 @@ B, hold out A) the script
    point, the nominal model's alignment kept for the model);
 3. scores what was added against the truth (the correlation benchmark's ``score``), the errors
    before (nominal) and after (correlated model) on both records, the **carry** = held-out gain /
-   fit-record gain of the log-spectral distance (dB) and of the NRMSE, and for a facility tone at one
+   fit-record gain of the log-spectral distance (dB) and of the NRMSE, the held-out gain over the
+   gain the held-out record's own correlation reached, and for a facility tone at one
    fixed frequency in both records whether it was fitted and how ``validate``'s campaign
    missed-lines classification calls it.
 
@@ -145,6 +147,18 @@ def carry(fit: list[float], held: list[float], min_gain: float) -> float | None:
     return gain(held) / g
 
 
+def own_fit_ratios(rows: list[dict]) -> None:
+    """Set ``vs_own_fit_lsd`` / ``_nrmse`` of each direction: its held-out gain over the gain the
+    held-out record's own correlation reached (the other direction's fit gain; None when that is
+    below ``MIN_GAIN`` or not measured).  The carry divides by the *fit* record's gain, so it also
+    measures how much more there was to gain on one record than on the other; this ratio does not."""
+    own = {(r["campaign"], r["fit_record"]): r for r in rows}
+    for r in rows:
+        o = own.get((r["campaign"], r["held_record"]))
+        for key, ek in (("lsd", "lsd_db"), ("nrmse", "nrmse")):
+            r[f"vs_own_fit_{key}"] = carry(o["fit_eval"][ek], r["held_eval"][ek], MIN_GAIN[key]) if o else None
+
+
 def tone_verdict(missed: list[dict], freq: float | None, tol: float = TONE_TOL_HZ) -> str | None:
     """How ``validate``'s ``missed_lines`` call the tone at ``freq`` ("fixed", "order", "single record",
     ...; "not missed" when no missed line is within ``tol``; None without a tone)."""
@@ -231,6 +245,7 @@ def summary(rows: list[dict]) -> dict:
         g_fit = sum(gain(r["fit_eval"][ek]) for r in ok)
         out[f"pooled_carry_{key}"] = sum(gain(r["held_eval"][ek]) for r in ok) / g_fit if ok and g_fit > 0 else None
         out[f"carry_{key}_defined_on"] = len(ok)
+        out[f"median_vs_own_fit_{key}"] = _median([r.get(f"vs_own_fit_{key}") for r in rows])
         for side in ("fit_eval", "held_eval"):
             out[f"median_{side}_{key}"] = [_median([r[side][ek][i] for r in rows]) for i in (0, 1)]
         out[f"held_{key}_worse_on"] = sum(r["held_eval"][ek][1] > r["held_eval"][ek][0] + MIN_GAIN[key]
@@ -245,21 +260,23 @@ def summary(rows: list[dict]) -> dict:
 
 def table(rows: list[dict]) -> str:
     lines = ["| campaign | fit on -> held out | added on the fit record (fitted / true) | LSD fit (dB) | "
-             "LSD held out (dB) | carry LSD | NRMSE fit | NRMSE held out | carry NRMSE | tone: fitted / validate |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "LSD held out (dB) | carry LSD | NRMSE fit | NRMSE held out | carry NRMSE | held-out gain / own fit's "
+             "(LSD, NRMSE) | tone: fitted / validate |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         tone = r.get("tone")
         tl = f"{'yes' if tone['fitted_on_fit_record'] else 'no'} / {tone['validate_class']}" if tone else ""
         lines.append(f"| {r['campaign']} | {r['fit']} -> {r['held_out']} | {added_label(r)} | "
                      f"{_pair(r['fit_eval']['lsd_db'], '.2f')} | {_pair(r['held_eval']['lsd_db'], '.2f')} | "
                      f"{_num(r['carry_lsd'])} | {_pair(r['fit_eval']['nrmse'], '.3f')} | "
-                     f"{_pair(r['held_eval']['nrmse'], '.3f')} | {_num(r['carry_nrmse'])} | {tl} |")
+                     f"{_pair(r['held_eval']['nrmse'], '.3f')} | {_num(r['carry_nrmse'])} | "
+                     f"{_num(r.get('vs_own_fit_lsd'))}, {_num(r.get('vs_own_fit_nrmse'))} | {tl} |")
     s = summary(rows)
     if rows:
         lines.append(f"| **median** ({s['directions']} directions) | | | "
                      f"{_pair(s['median_fit_eval_lsd'], '.2f')} | {_pair(s['median_held_eval_lsd'], '.2f')} | "
                      f"{_num(s['median_carry_lsd'])} | {_pair(s['median_fit_eval_nrmse'], '.3f')} | "
-                     f"{_pair(s['median_held_eval_nrmse'], '.3f')} | {_num(s['median_carry_nrmse'])} | |")
+                     f"{_pair(s['median_held_eval_nrmse'], '.3f')} | {_num(s['median_carry_nrmse'])} | "
+                     f"{_num(s['median_vs_own_fit_lsd'])}, {_num(s['median_vs_own_fit_nrmse'])} | |")
     lines += ["", f"- carry defined (fit record gained >= {MIN_GAIN['lsd']} dB / {MIN_GAIN['nrmse']} NRMSE) on "
               f"{s.get('carry_lsd_defined_on', 0)} / {s.get('carry_nrmse_defined_on', 0)} of {len(rows)} directions; "
               f"pooled carry (sum of held-out gains / sum of fit gains): LSD {_num(s.get('pooled_carry_lsd'))}, "
@@ -302,7 +319,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", nargs="*", help="campaign names or indices to run")
     ap.add_argument("--out", help="folder for the records, reports and campaign_benchmark.json (default: temp)")
     ap.add_argument("--workers", type=int, default=1, help="worker processes of each correlation and validation")
+    ap.add_argument("--table", metavar="JSON", help="an earlier campaign_benchmark.json: print its table (no runs)")
     args = ap.parse_args(argv)
+    if args.table:
+        rows = json.loads(Path(args.table).read_text())["rows"]
+        own_fit_ratios(rows)
+        print(table(rows))
+        return 0
     camps = plan()
     if args.quick:
         camps = [c for c in camps if c["name"] in QUICK]
@@ -323,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{_num(r['carry_lsd'])}; NRMSE carry {_num(r['carry_nrmse'])}"
                   + (f"; tone {r['tone']}" if "tone" in r else "")
                   + f" ({r['correlate_s']:.0f} + {r['validate_s']:.0f} s)", flush=True)
+        own_fit_ratios(rows)
         # written after every campaign: a long run leaves what it measured
         (out / "campaign_benchmark.json").write_text(json.dumps(
             {"commit": _commit(), "workers": args.workers, "seconds": time.perf_counter() - t0, "campaigns": camps,
