@@ -147,10 +147,11 @@ def test_measured_record_e1_phase_current_offset(tmp_path, all_fmus):
     assert off[0]["parameters"]["offset_coil1"] == pytest.approx(0.010, rel=0.25)
     assert abs(off[0]["parameters"]["offset_coil2"]) < 0.2 * off[0]["parameters"]["offset_coil1"]
     lo, hi = off[0]["intervals"]["offset_coil1"]
-    # the interval holds the transfer-path error of the model on its other lines (13 % on E1: +-26 %) and the
-    # torque constant the record leaves open (the offset's line is Km delta; uniform over +-30 %: +-35 %), in
-    # quadrature +-44 %: narrower than +-50 %, or the record would not size the offset
-    assert lo < 0.010 < hi and hi - lo < 1.0 * off[0]["parameters"]["offset_coil1"], (lo, hi)
+    # the interval holds the statistical part (this 4 s fit window), the transfer-path error of the model on its
+    # other lines (13 % on E1: +-26 %) and the torque constant the record leaves open (the offset's line is
+    # Km delta; uniform over +-30 %: +-35 %), in quadrature: [4.6, 16.2] mA here, [6.3, 14.6] with the default
+    # 8 s window.  The record determines the offset's sign (lo > 0), and its size within +-75 %
+    assert 0 < lo < 0.010 < hi and hi - lo < 1.5 * off[0]["parameters"]["offset_coil1"], (lo, hi)
     assert rep["unexplained"], "the lines the model still misses (8 and 12 f_e) must be listed"
     assert rep["error_after"]["Tz"]["log_spectral_distance_db"] < rep["error_before"]["Tz"]["log_spectral_distance_db"]
     report = json.loads((tmp_path / "e1" / "correlation_report.json").read_text())
