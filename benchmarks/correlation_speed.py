@@ -1,7 +1,7 @@
 """What a correlation costs, in model runs: ``cosim correlate`` on a 30 s test-bench record next to
 one ``cosim run`` of the same breadboard for the record's length plus its drive time, in one run.
 
-    python benchmarks/correlation_speed.py [--duration 30] [--workers 2] [--out DIR] [--json FILE]
+    python benchmarks/correlation_speed.py [--duration 30] [--workers 2] [--before] [--out DIR] [--json FILE]
     python benchmarks/correlation_speed.py --dask 1 2 4 [--duration 10]
 
 The record comes from the test bench's hardware emulator (``cosim.testbench.emulate_record``: physics
@@ -16,6 +16,10 @@ load:
 - ``correlate``: the correlation in this process with ``--workers`` local worker processes, with the
   model runs and simulated seconds at the end of each phase (baseline, identification, transfer
   error, each round of candidates, verification; from ``Correlator.progress``).
+
+``--before``: the correlation also without its prefetch (``Settings.prefetch = False``: the
+identification's sensitivity runs after the baseline instead of beside it), first, on the same
+record and load, with both fits compared.
 
 ``--dask N ...``: the same correlation on a fresh ``distributed.LocalCluster`` of N worker processes
 (one thread each) per N, through ``Settings.scheduler`` (``cosim correlate --scheduler``), next to

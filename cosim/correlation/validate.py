@@ -108,10 +108,9 @@ def campaign_lines(per: list[dict]) -> list[dict]:
             ratio = per[j]["f_e_hz"] / fe_i
             if abs(other["freq_hz"] - ln["freq_hz"] * ratio) <= tol and all(k != j for k, _, _ in order):
                 order.append((j, b, other))
-        distinct = len({round(per[k]["f_e_hz"], 9) for k, _, _ in fixed}) > 1
-        if len(fixed) > 1 and distinct and len(fixed) >= len(order):
+        if len(fixed) > 1 and _speeds(per, fixed) > 1 and len(fixed) >= len(order):
             kind, group = "fixed", fixed
-        elif len(order) > 1 and len({round(per[k]["f_e_hz"], 9) for k, _, _ in order}) > 1:
+        elif len(order) > 1 and _speeds(per, order) > 1:
             kind, group = "order", order
         elif len(fixed) > 1:
             kind, group = "undetermined (same electrical frequency)", fixed
@@ -124,6 +123,11 @@ def campaign_lines(per: list[dict]) -> list[dict]:
                     "records": [per[k]["record"] for k, _, _ in group],
                     "amplitude": [float(x["amplitude"]) for _, _, x in group]})
     return out
+
+
+def _speeds(per: list[dict], group: list[tuple]) -> int:
+    """Distinct electrical frequencies among the records of a group of ``(record, index, line)``."""
+    return len({round(per[k]["f_e_hz"], 9) for k, _, _ in group})
 
 
 def markdown(report: dict) -> str:
