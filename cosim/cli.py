@@ -176,10 +176,10 @@ def cmd_correlate(args) -> int:
                     figures=not args.no_figures,
                     echo=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)),
                     progress=None if args.no_progress else (lambda p: print(p.line(), file=sys.stderr, flush=True)))
-    ch = next(iter(rep["error_before"]))
-    eb, ea = rep["error_before"][ch], rep["error_after"][ch]
+    per = rep.get("per_record", [rep])  # a campaign: one report per record beside the shared parameters
+    unexplained = sum(len(r["unexplained"]) for r in per)
     print(f"{rep['record']}: {len(rep['effects_added'])} effect(s) added, {len(rep['parameter_updates'])} "
-          f"parameter(s) corrected, {len(rep['unexplained'])} line(s) unexplained; {rep['model_runs']} model runs, "
+          f"parameter(s) corrected, {unexplained} line(s) unexplained; {rep['model_runs']} model runs, "
           f"{time.perf_counter() - t0:.0f} s")
 
     def unit(u) -> str:  # a value's unit as its FMU declares it (none for a ratio)
@@ -190,9 +190,13 @@ def cmd_correlate(args) -> int:
             f"{k} = {v:.4g}{unit(e.get('parameter_units', {}).get(k))}" for k, v in e["parameters"].items()))
     for u in rep["parameter_updates"]:
         print(f"  ~ {u['unit']}.{u['parameter']}: {u['before']:.4g} -> {u['after']:.4g}{unit(u.get('parameter_unit'))}")
-    print(f"  {ch}: log-spectral distance {eb['log_spectral_distance_db']:.2f} -> "
-          f"{ea['log_spectral_distance_db']:.2f} dB,"
-          f" NRMSE {eb['nrmse']:.3f} -> {ea['nrmse']:.3f}  ({args.output}/correlation_report.md)")
+    for r in per:
+        ch = next(iter(r["error_before"]))
+        eb, ea = r["error_before"][ch], r["error_after"][ch]
+        print(f"  {r['record'] + ' ' if len(per) > 1 else ''}{ch}: log-spectral distance "
+              f"{eb['log_spectral_distance_db']:.2f} -> {ea['log_spectral_distance_db']:.2f} dB,"
+              f" NRMSE {eb['nrmse']:.3f} -> {ea['nrmse']:.3f}")
+    print(f"  report: {args.output}/correlation_report.md")
     return 0
 
 
@@ -381,7 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=cmd_validate)
 
     c = sub.add_parser("correlate", help="correlate the model with a measured record")
-    c.add_argument("record", help="record CSV with its TOML sidecar")
+    c.add_argument("record", nargs="+", help="record CSV with its TOML sidecar; several records of one hardware "
+                   "(a test campaign) are correlated jointly: one model, shared parameters")
     c.add_argument("-o", "--output", required=True, help="output folder")
     c.add_argument("--scenario", help="model scenario (default: from the record's configuration)")
     c.add_argument("--fmu-dir", help="take the FMUs from this folder (same file names)")

@@ -30,11 +30,13 @@ from cosim.correlation.spectral import complex_lines, detection_threshold
 from cosim.model.scenario import on_step_grid
 
 
-def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path | None = None,
+def correlate(record_path: str | Path | list[str | Path], out_dir: str | Path, scenario: str | Path | None = None,
               fmu_dir: str | Path | None = None, settings: Settings | None = None, figures: bool = True,
               echo=None, progress=None) -> dict:
     """Run the whole procedure and write the report, scenario and figures into ``out_dir``.
 
+    ``record_path``: one record, or a list of records of one hardware (a test campaign, correlated
+    jointly: :func:`correlate_campaign`; a list of one is one record).
     ``echo``: a callable that receives each step of the loop as it happens (a line of text);
     ``progress``: a callable given a :class:`cosim.correlation.loop.Progress` when each phase and
     round is done (run count, elapsed time, best dBIC so far).
@@ -42,6 +44,10 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
     """
     from cosim.analysis.output_dir import OutputFolder
 
+    if isinstance(record_path, list | tuple):
+        if len(record_path) > 1:
+            return correlate_campaign(record_path, out_dir, scenario, fmu_dir, settings, figures, echo, progress)
+        record_path = record_path[0]
     rec = read_record(record_path, require_sidecar=True)
     folder = OutputFolder(out_dir)  # checked before the record's model runs: path, writable, not the user's files
     cor = Correlator(rec, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
@@ -65,6 +71,47 @@ def correlate(record_path: str | Path, out_dir: str | Path, scenario: str | Path
         write_markdown(rep, out / "correlation_report.md")
         if figures:
             plot_correlation(cor, rep, out)
+        staged.commit(True)
+    return rep
+
+
+def correlate_campaign(record_paths: list[str | Path], out_dir: str | Path, scenario: str | Path | None = None,
+                       fmu_dir: str | Path | None = None, settings: Settings | None = None, figures: bool = True,
+                       echo=None, progress=None) -> dict:
+    """Correlate several records of one hardware jointly (:mod:`cosim.correlation.campaign`) and write
+    ``correlation_report.json`` / ``.md``, ``correlated_scenario.toml`` (the shared hardware, at the first
+    record's operating point) and each record's own report and figures under ``records/STEM/``."""
+    from cosim.analysis.output_dir import OutputFolder
+    from cosim.correlation.campaign import Campaign
+    from cosim.correlation.campaign_report import build_campaign, campaign_markdown
+
+    recs = [read_record(r, require_sidecar=True) for r in record_paths]  # every record readable first
+    folder = OutputFolder(out_dir)
+    camp = Campaign(recs, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
+    camp.echo = echo
+    camp.progress = progress
+    with folder as staged:
+        try:
+            camp.run()
+            rep = build_campaign(camp)
+        finally:
+            camp.close()
+        out = staged.path
+        first = camp.members[0]
+        step = float(first.runner.base.get("experiment.step", first.scenario.experiment.step))
+        stop = on_step_grid(0.0, first.op.drive_time + first.op.duration, step)
+        params = {**first.runner.base, **first.final.params, "experiment.stop": stop}
+        write_scenario(copy.deepcopy(first.scenario), params, out / "correlated_scenario.toml",
+                       f"{first.scenario_path.stem} correlated jointly with {rep['record']} (at the operating point "
+                       f"of {first.rec.path.name})")
+        (out / "correlation_report.json").write_text(json_out.dumps(rep, indent=2, default=float))
+        campaign_markdown(rep, out / "correlation_report.md")
+        for m, own in zip(camp.members, rep["per_record"], strict=True):
+            sub = out / "records" / m.rec.path.stem
+            sub.mkdir(parents=True, exist_ok=True)
+            write_markdown(own, sub / "correlation_report.md")
+            if figures:
+                plot_correlation(m, own, sub)
         staged.commit(True)
     return rep
 
@@ -97,5 +144,6 @@ def evaluate_scenario(record_path: str | Path, scenario: str | Path, fmu_dir: st
 
 
 __all__ = ["BearingGeometry", "CONFIGURATIONS", "Correlator", "DriveFrequencies", "OperatingPoint", "Progress",
-           "SCENARIO_DIR", "Settings", "complex_lines", "correlate", "detection_threshold", "evaluate_scenario",
+           "SCENARIO_DIR", "Settings", "complex_lines", "correlate", "correlate_campaign", "detection_threshold",
+           "evaluate_scenario",
            "operating_overrides", "unit_roles", "write_scenario"]

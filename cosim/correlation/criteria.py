@@ -31,3 +31,18 @@ def look_elsewhere(searched: int) -> float:
 def delta_bic(r_new: np.ndarray, r_old: np.ndarray, k_new: int, k_old: int, searched: int = 1) -> float:
     """BIC change of a candidate (negative: the data favour it), look-elsewhere term included."""
     return bic(r_new, k_new) - bic(r_old, k_old) + look_elsewhere(searched)
+
+
+def joint_delta_bic(r_new: list[np.ndarray], r_old: list[np.ndarray], k_new: int, k_old: int,
+                    searched: int = 1) -> float:
+    """BIC change over several records (a test campaign), each with its own residual variance.
+
+    ``sum_j n_j ln(RSS_new_j / RSS_old_j) + (k_new - k_old) ln(sum_j n_j) + 2 ln M``: the parameters are
+    shared, so they are paid once on all the residuals; every record keeps its own noise level (a
+    quiet record is not drowned by a noisy one).  With one record it is :func:`delta_bic`.
+    """
+    n = sum(len(r) for r in r_new)
+    dev = sum(len(a) * math.log((float(np.sum(np.asarray(a) ** 2)) + 1e-12) / (float(np.sum(np.asarray(b) ** 2))
+                                                                              + 1e-12))
+              for a, b in zip(r_new, r_old, strict=True))
+    return dev + (k_new - k_old) * math.log(max(n, 1)) + look_elsewhere(searched)

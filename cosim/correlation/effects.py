@@ -147,6 +147,12 @@ class Effect:
     def propose(self, ctx: Correlator, cur: Evaluation, residual: list[dict]) -> Proposal | None:
         raise NotImplementedError
 
+    def at(self, ctx: Correlator, cur: Evaluation, fixed: dict) -> Proposal | None:
+        """The effect at this record's operating point, with the values another record of a test campaign
+        chose (``fixed``, e.g. a bearing order), to be fitted here too (:mod:`cosim.correlation.campaign`);
+        None: it is fitted only where the residual proposes it (a floor effect)."""
+        return None
+
     def variants(self, ctx: Correlator, prop: Proposal, cur: Evaluation) -> list[dict]:
         """Parameter sets of the model runs (fit window) the fit needs."""
         return []
@@ -195,6 +201,13 @@ class LineEffect(Effect):
         if any(abs(r["freq_hz"] - sig[0]) <= ctx.tol_hz for r in residual) or (update and ctx.line_off(cur, sig[0])):
             return Proposal(self, sig, update=update)
         return None
+
+    def at(self, ctx, cur, fixed):
+        # its lines are drive orders: they exist at every operating point whose band holds them
+        sig = [f for f in self.orders(ctx) if ctx.s.f_min <= f <= ctx.f_hi]
+        if not sig:
+            return None
+        return Proposal(self, sig, dict(fixed), update=ctx.nominal(self.role, self.amplitude_name()) != 0.0)
 
     # coordinates <-> parameters
     def _theta(self, ctx, params: dict) -> tuple[np.ndarray, list[float]]:
@@ -264,8 +277,9 @@ class LineEffect(Effect):
         theta1 = theta + lf.dtheta
         values, std = self._values_std(theta1, lf.cov)
         pred = ctx.objective(cur, lines, model_lines=np.abs(m0l + jl @ lf.dtheta))
+        # cov, jl (Jacobian on the round's line set) and theta0: a test campaign combines the records' fits
         return Fit({**cur.params, **self._params(ctx, theta1, prop.fixed)}, values, len(theta1), pred, std, lf.dof,
-                   ctx.transfer_eps, {"jac": jac, "theta": theta1})
+                   ctx.transfer_eps, {"jac": jac, "theta": theta1, "cov": lf.cov, "jl": jl, "theta0": theta})
 
     def refine(self, ctx, prop, fit, cur, lines):
         """Chord (simplified Newton) steps with the first Jacobian until the coordinates settle."""
@@ -430,9 +444,24 @@ class BearingRipple(LineEffect):
             return None
         order = best[1]
         fr = order * f_wg
-        sidebands = [x for n in (4, 8) for x in (n * f_e - fr, n * f_e + fr) if ctx.s.f_min <= x <= ctx.f_hi]
         return Proposal(self, [fr], {f"{ctx.roles['hd']}.bearing_ripple_order": float(order)}, searched,
-                        predicts=sidebands)
+                        predicts=self._sidebands(ctx, fr))
+
+    @staticmethod
+    def _sidebands(ctx, fr: float) -> list[float]:
+        """Hz: the speed-modulation sidebands ``4 f_e +- fr``, ``8 f_e +- fr`` inside the band."""
+        f_e = ctx.drive.f_e
+        return [x for n in (4, 8) for x in (n * f_e - fr, n * f_e + fr) if ctx.s.f_min <= x <= ctx.f_hi]
+
+    def at(self, ctx, cur, fixed):
+        # the order another record chose, at this record's wave-generator speed (a fixed tone is not there)
+        key = f"{ctx.roles['hd']}.bearing_ripple_order"
+        if key not in fixed or ctx.drive.f_wg <= 0:
+            return None
+        fr = float(fixed[key]) * ctx.drive.f_wg
+        if not ctx.s.f_min <= fr <= ctx.f_hi:
+            return None
+        return Proposal(self, [fr], dict(fixed), predicts=self._sidebands(ctx, fr))
 
     def check(self, ctx, prop, fit, before, after):
         """Its sidebands (not fitted) must be seen and must come closer to the record."""

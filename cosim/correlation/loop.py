@@ -415,6 +415,17 @@ class Correlator:
                 start = None
         return None if best is None else (float(pts[best[0]]), float(pts[best[1] - 1]))
 
+    def measure_transfer(self, cur: Evaluation) -> int:
+        """Set :attr:`transfer_eps`, the model's gain error on the strong lines it does predict (not the
+        residual lines it misses, :func:`cosim.correlation.fit.transfer_error`); returns the line count."""
+        missing = [r["freq_hz"] for r in self.residual_lines(cur)]
+        strong = [f for f in self.strong_lines(count=16) if all(abs(f - g) > self.tol_hz for g in missing)]
+        self.transfer_eps = transfer_error(np.abs(self.record_lines(strong)), np.abs(self.model_lines(cur, strong)),
+                                           self.line_floor(strong))
+        self.say(f"transfer-path error from the {len(strong)} strong lines the model predicts: "
+                 f"{100 * self.transfer_eps:.1f} %")
+        return len(strong)
+
     # --- the loop -----------------------------------------------------------------------------
     def candidates(self) -> list[Effect]:
         """Effects of the catalogue not yet accepted or rejected whose unit is in the scenario."""
@@ -441,14 +452,8 @@ class Correlator:
                 self.delay = cur.delay
             self.phase_done("identification", f"{len(ident.after)} parameter(s) corrected" if ident is not None
                             else "no parameter corrected")
-        # the model's gain error on the strong lines it does predict (not the residual lines it misses)
-        missing = [r["freq_hz"] for r in self.residual_lines(cur)]
-        strong = [f for f in self.strong_lines(count=16) if all(abs(f - g) > self.tol_hz for g in missing)]
-        self.transfer_eps = transfer_error(np.abs(self.record_lines(strong)), np.abs(self.model_lines(cur, strong)),
-                                           self.line_floor(strong))
-        self.say(f"transfer-path error from the {len(strong)} strong lines the model predicts: "
-                        f"{100 * self.transfer_eps:.1f} %")
-        self.phase_done("transfer error", f"{100 * self.transfer_eps:.1f} % from {len(strong)} lines")
+        count = self.measure_transfer(cur)
+        self.phase_done("transfer error", f"{100 * self.transfer_eps:.1f} % from {count} lines")
         k_total = 0
         self.initial_residual = None
         for rnd in range(1, s.max_rounds + 1):

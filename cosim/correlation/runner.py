@@ -73,6 +73,7 @@ class ModelRunner:
         self.runs = 0
         self.simulated_s = 0.0
         self._executor: Executor | None = None  # started at the first batch that needs it
+        self._shared: ModelRunner | None = None  # the runner whose executor this one uses (a test campaign)
 
     @staticmethod
     def _key(params: dict, duration: float) -> str:
@@ -89,27 +90,24 @@ class ModelRunner:
 
         ``beside``: ``(params, duration)`` runs to make in the same batch and cache, for a later call
         (a single run leaves the other workers idle: the runs the next phase will need fill them)."""
-        keys = [self._key(v, duration) for v in variants]
-        todo = [(k, v, duration) for k, v in zip(keys, variants, strict=True)] + \
-            [(self._key(v, d), v, d) for v, d in beside]
-        uniq = {k: (v, d) for k, v, d in todo if k not in self.cache}
-        if uniq:
-            jobs = [self._job(v, d) for v, d in uniq.values()]
-            if self.scheduler or (self.workers > 1 and len(jobs) > 1):
-                if self._executor is None:
-                    self._executor = make_executor(self.workers, self.scheduler)
-                results = run_all(self._executor, run_job, jobs)
-            else:  # one run: no worker to start or to ship the arrays back from
-                results = [run_job(j) for j in jobs]
-            for k, r in zip(uniq, results, strict=True):
-                if isinstance(r, TaskFailure):
-                    raise InputError(f"model run failed: {r.message}")
-                if "error" in r:
-                    raise InputError(f"model run failed: {r['error']}")
-                self.cache[k] = self._condition(r)
-                self.runs += 1
-                self.simulated_s += self.op.drive_time + uniq[k][1]
-        return [self.cache[k] for k in keys]
+        run_batch([(self, v, duration) for v in variants] + [(self, v, d) for v, d in beside])
+        return [self.cache[self._key(v, duration)] for v in variants]
+
+    def share_executor(self, owner: ModelRunner) -> None:
+        """Run this runner's batches on ``owner``'s executor (the records of a test campaign share the
+        workers; :func:`run_batch` puts runs of several runners into one batch)."""
+        self._shared = owner
+
+    def executor(self, jobs: int) -> Executor | None:
+        """The executor for a batch of ``jobs`` runs, started at the first batch that needs it; None: run
+        in this process (one run, or one worker: no worker to start or to ship the arrays back from)."""
+        if self._shared is not None:
+            return self._shared.executor(jobs)
+        if not (self.scheduler or (self.workers > 1 and jobs > 1)):
+            return None
+        if self._executor is None:
+            self._executor = make_executor(self.workers, self.scheduler)
+        return self._executor
 
     def _condition(self, r: dict) -> dict:
         t = r["time"]
@@ -130,7 +128,31 @@ class ModelRunner:
         return {ch: np.interp(tq, result["time"], x) for ch, x in result["data"].items()}
 
     def close(self) -> None:
-        """Stop the executor's workers (a run in flight is killed)."""
+        """Stop the executor's workers (a run in flight is killed); a shared executor is its owner's to stop."""
         if self._executor is not None:
             self._executor.close()
             self._executor = None
+
+
+def run_batch(requests: list[tuple[ModelRunner, dict, float]]) -> None:
+    """Run every ``(runner, params, duration)`` not yet in its runner's cache, in one batch on the first
+    runner's executor (runners of one campaign share it, :meth:`ModelRunner.share_executor`), and cache
+    the results.  A run asked twice is made once."""
+    uniq: dict[tuple[int, str], tuple[ModelRunner, dict, float]] = {}
+    for runner, params, duration in requests:
+        key = (id(runner), runner._key(params, duration))
+        if key[1] not in runner.cache and key not in uniq:
+            uniq[key] = (runner, params, duration)
+    if not uniq:
+        return
+    jobs = [r._job(v, d) for r, v, d in uniq.values()]
+    executor = requests[0][0].executor(len(jobs))
+    results = run_all(executor, run_job, jobs) if executor is not None else [run_job(j) for j in jobs]
+    for (_, k), (runner, _, duration), r in zip(uniq, uniq.values(), results, strict=True):
+        if isinstance(r, TaskFailure):
+            raise InputError(f"model run failed: {r.message}")
+        if "error" in r:
+            raise InputError(f"model run failed: {r['error']}")
+        runner.cache[k] = runner._condition(r)
+        runner.runs += 1
+        runner.simulated_s += runner.op.drive_time + duration

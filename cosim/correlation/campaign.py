@@ -1,0 +1,509 @@
+"""Joint correlation of a test campaign: several records of one hardware (``cosim correlate A.csv B.csv -o DIR``).
+
+A campaign records one SADM at several operating points.  One record cannot tell an order-locked
+effect from a fixed tone, nor a line on the output-body resonance from a larger effect; several
+records of the same hardware can, if one model must explain them all.  The campaign keeps one
+:class:`cosim.correlation.loop.Correlator` per record (its operating point, drive time, alignment
+delay, windows and model runner: what is per record) and makes every decision once, for all:
+
+- **shared**: the hardware's parameter updates, the effects and their sizes (one parameter set,
+  ``cur.params``, the same in every record's evaluation);
+- **hardware identification** (:mod:`.identify`) runs on each record; a parameter identified on
+  several records takes their inverse-variance mean in ``ln(value)`` (its interval widened by the
+  Birge ratio when the records disagree beyond their intervals), and the shared update is kept only
+  if on every record it reduces the identification lines' mismatch and worsens no whole-record error;
+- **candidates** are proposed from any record; a line effect is then fitted on every record whose
+  band holds its signature, at that record's orders (:meth:`cosim.correlation.effects.Effect.at`),
+  and its values chosen in another record (a bearing order) are taken as they are;
+- **joint fit**: each record's fit gives the effect's linear coordinates ``theta_j`` with a
+  covariance ``C_j`` (statistical plus the record's transfer-path error ``eps_j^2 theta theta^T``);
+  the shared coordinates are ``(sum C_j^-1)^-1 sum C_j^-1 theta_j``, and their statistical
+  covariance is scaled by the Birge ratio ``chi^2 / dof`` where that exceeds 1 (records that disagree
+  widen the interval instead of being averaged away).  Floor effects combine their values the same
+  way (in ``ln`` for positive sizes);
+- **criterion**: :func:`cosim.correlation.criteria.joint_delta_bic` over the records' objectives,
+  each record's objective holding the effect's own lines at its operating point (a line it predicts
+  where the record has none counts against it);
+- **falsification**: the loop's tests, on every record that shows the effect's signature (physical
+  bounds at each operating point, held-out part, phase lock, the effect's own check), and the
+  whole-record errors on every record: an effect must explain each record at its own operating point.
+
+Left out of the campaign: the joint refit of an accepted effect with the hardware's parameters
+(``HardwareIdentification.joint``, per record in a single-record correlation) and the chord-step
+refinement of a line effect (:meth:`Effect.refine`): the records' own operating points take their
+place.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+import cosim.correlation.criteria as criteria
+import cosim.correlation.falsify as falsify
+from cosim.analysis.records import Record
+from cosim.correlation.effects import Effect, Fit, LineEffect, Proposal
+from cosim.correlation.identify import HardwareIdentification, Identification
+from cosim.correlation.loop import Accepted, Correlator, Progress, Settings
+from cosim.correlation.residual import Evaluation
+from cosim.correlation.runner import run_batch
+from cosim.errors import InputError
+
+BIRGE_MIN_DOF = 1
+PPP_ITERATIONS = 5  # fixed-point steps of a mean whose covariance is relative to it (converges in 2-3)
+
+
+@dataclass
+class Candidate:
+    """An effect as the campaign fits it: one proposal and own fit per record, and the joint fit."""
+
+    effect: Effect
+    props: list[Proposal | None]   # per record (None: not fitted on that record)
+    shown: list[bool]              # the record's own residual shows the signature (falsified there)
+    fits: list[Fit | None]         # each record's own fit
+    lines: list[list[float]]       # each record's line set (the round's, with the effect's lines)
+    r_cur: list[np.ndarray]        # each record's objective before, on its line set
+    fit: Fit                       # the joint fit
+    searched: int = 1
+    predicted: list[np.ndarray] = field(default_factory=list)
+
+
+def combine(estimates: list[np.ndarray], covs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Inverse-covariance mean of several estimates of one vector, its covariance and the Birge ratio.
+
+    Parameters
+    ----------
+    estimates : (q,) each.
+    covs : (q, q) each, the full uncertainty of each estimate.
+
+    Returns
+    -------
+    tuple
+        ``(mean, cov, ratio)``: ``cov = (sum C_j^-1)^-1`` and ``ratio = chi^2 / dof`` of the estimates
+        about the mean (``dof = q (M - 1)``; 1 with one estimate).  A ratio above 1 says the estimates
+        disagree beyond their covariances (PDG's scale factor: the caller widens by it).
+    """
+    q = len(estimates[0])
+    infos = [np.linalg.pinv(np.asarray(c, dtype=float) + 1e-30 * np.eye(q)) for c in covs]
+    w = sum(infos)
+    mean = np.linalg.pinv(w) @ sum(i @ np.asarray(e, dtype=float) for i, e in zip(infos, estimates, strict=True))
+    chi2 = sum(float((e - mean) @ i @ (e - mean)) for i, e in zip(infos, estimates, strict=True))
+    dof = q * (len(estimates) - 1)
+    return mean, np.linalg.pinv(w), (chi2 / dof if dof >= BIRGE_MIN_DOF else 1.0)
+
+
+class Campaign:
+    """Several records of one hardware against one model scenario, correlated jointly (module docstring)."""
+
+    def __init__(self, records: list[Record], scenario_path: Path | None = None, fmu_dir: Path | None = None,
+                 settings: Settings | None = None):
+        if len(records) < 2:
+            raise InputError("a test campaign needs at least two records (one record: a correlation of its own)")
+        names = [r.path.name for r in records]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise InputError(f"record {dup[0]!r} is given twice: a campaign's records are told apart by their names",
+                             file=str(records[0].path))
+        self.s = settings or Settings()
+        self.members = [Correlator(r, scenario_path, fmu_dir, self.s) for r in records]
+        first = self.members[0]
+        for m in self.members[1:]:
+            if m.scenario_path.resolve() != first.scenario_path.resolve():
+                raise InputError(f"its model is {m.scenario_path.name} (configuration {m.op.configuration!r}), that of "
+                                 f"{first.rec.path.name} is {first.scenario_path.name} ({first.op.configuration!r}): a "
+                                 "campaign is one hardware and one model scenario (pass --scenario)",
+                                 file=str(m.rec.path))
+            if m.primary != first.primary:
+                raise InputError(f"its primary channel is {m.primary!r}, that of {first.rec.path.name} "
+                                 f"{first.primary!r}",
+                                 file=str(m.rec.path))
+            m.runner.share_executor(first.runner)
+        self.accepted: list[Accepted] = []
+        self.identified: list[Identification] = []
+        self.rejected: list[dict] = []
+        self.notes: list[str] = []
+        self.log: list[str] = []
+        self.echo = None      # callable(str): progress lines (the command line prints them)
+        self.progress = None  # callable(Progress): one call per phase and round
+        self._t0 = time.perf_counter()
+        for m in self.members:
+            m.initial_residual = None
+            m.echo = self._forward(m)
+
+    # --- bookkeeping --------------------------------------------------------------------------
+    def _forward(self, m: Correlator):
+        def echo(line: str) -> None:
+            if self.echo is not None:
+                self.echo(f"{m.rec.path.stem}: {line}")
+        return echo
+
+    @property
+    def runs(self) -> int:
+        return sum(m.runner.runs for m in self.members)
+
+    def say(self, text: str) -> None:
+        self.log.append(text)
+        if self.echo is not None:
+            self.echo(f"[{time.perf_counter() - self._t0:6.0f} s, {self.runs:3d} runs] campaign: {text}")
+
+    def phase_done(self, phase: str, detail: str = "") -> None:
+        if self.progress is not None:
+            kept = [(i.delta_bic, "hardware identification") for i in self.identified]
+            kept += [(a.delta_bic, a.proposal.effect.label()) for a in self.accepted]
+            best, label = min(kept, key=lambda k: k[0]) if kept else (None, None)
+            self.progress(Progress(phase, self.runs, time.perf_counter() - self._t0, best, label, detail))
+
+    def close(self) -> None:
+        for m in self.members:
+            m.runner.close()
+
+    @staticmethod
+    def full_s(m: Correlator) -> float:
+        return len(m.t_full) / m.fs
+
+    def evaluate_all(self, params: dict, align: bool = False) -> list[Evaluation]:
+        """Full-length runs of ``params`` on every record, in one batch."""
+        run_batch([(m.runner, params, self.full_s(m)) for m in self.members])
+        return [m.evaluate(params, align=align) for m in self.members]
+
+    # --- the loop -------------------------------------------------------------------------------
+    def run(self) -> list[Evaluation]:
+        """Run the joint loop; returns each record's final full-length evaluation."""
+        s, hw = self.s, HardwareIdentification()
+        parallel = s.prefetch and (s.workers > 1 or s.scheduler is not None)
+        beside = [(m.runner, v, m.fit_n / m.fs) for m in self.members for v in hw.sensitivity_variants(m, {})] \
+            if s.identify and parallel else []
+        run_batch([(m.runner, {}, self.full_s(m)) for m in self.members] + beside)
+        cur = []
+        for m in self.members:
+            ev = m.evaluate({}, align=True)
+            m.delay, m.baseline = ev.delay, ev
+            m.say(f"baseline model aligned with delay {m.delay * 1e3:.3f} ms; fit window {m.fit_n / m.fs:.2f} s, "
+                  f"held out {(len(m.t_full) - m.fit_n) / m.fs:.2f} s")
+            cur.append(ev)
+        self.phase_done("baseline", f"{len(self.members)} records")
+        if s.identify:
+            cur = self._identify(cur)
+            self.phase_done("identification", f"{len(self.identified[0].after)} shared parameter(s) corrected"
+                            if self.identified else "no parameter corrected")
+        for m, c in zip(self.members, cur, strict=True):
+            m.measure_transfer(c)
+        self.phase_done("transfer error", ", ".join(f"{100 * m.transfer_eps:.1f} %" for m in self.members))
+        k_total = 0
+        for rnd in range(1, s.max_rounds + 1):
+            residual = [m.residual_lines(c) for m, c in zip(self.members, cur, strict=True)]
+            for m, r in zip(self.members, residual, strict=True):
+                if m.initial_residual is None:
+                    m.initial_residual = r
+            lines = [m.comparison_lines([r["freq_hz"] for r in res]) for m, res in zip(self.members, residual,
+                                                                                        strict=True)]
+            options = self._options(cur, residual, lines, k_total)
+            for dbic, c in options:
+                self.say(f"round {rnd}: candidate {c.effect.label()} predicted joint dBIC {dbic:+.1f}, shown by "
+                         f"{sum(c.shown)} of {len(self.members)} records")
+            accepted = None
+            for dbic_pred, cand in options[: s.max_verified]:
+                if dbic_pred > -s.bic_threshold:
+                    break
+                accepted = self._verify(rnd, cand, cur, k_total)
+                if accepted is not None:
+                    break
+            summary = (f"{len(options)} candidate(s), best predicted dBIC {options[0][0]:+.1f} "
+                       f"({options[0][1].effect.label()})") if options else "no candidate matches the residual"
+            if accepted is None:
+                self.phase_done(f"round {rnd}", f"{summary}; nothing kept")
+                if not any(o[0] <= -s.bic_threshold for o in options):
+                    self.say(f"round {rnd}: no candidate pays for its parameters on the joint evidence")
+                    break
+                continue
+            accs, evs = accepted
+            self.accepted.append(accs[0])
+            for m, a, ev in zip(self.members, accs, evs, strict=True):
+                m.accepted.append(a)
+                m.delay = ev.delay
+            k_total += accs[0].fit.k
+            cur = evs
+            self.phase_done(f"round {rnd}", f"{summary}; kept {accs[0].proposal.effect.label()}")
+        for m, c in zip(self.members, cur, strict=True):
+            m.final = c
+        self.final = cur
+        return cur
+
+    # --- hardware identification ------------------------------------------------------------------
+    def _identify(self, cur: list[Evaluation]) -> list[Evaluation]:
+        """Each record's identification, combined into one shared update (module docstring)."""
+        hw = HardwareIdentification()
+        outs = [hw.run(m, c) for m, c in zip(self.members, cur, strict=True)]
+        est: dict[tuple[str, str], list[tuple[int, float, list[float]]]] = {}
+        for i, (_, ident) in enumerate(outs):
+            for role, name in (ident.names if ident is not None else []):
+                est.setdefault((role, name), []).append((i, ident.after[name], ident.intervals[name]))
+        if not est:
+            self.say("hardware identification: no record identified a parameter; the nominal values stay")
+            return cur
+        first = self.members[0]
+        values, intervals, per_record, why = {}, {}, {}, {}
+        params = dict(cur[0].params)
+        for (role, name), lst in est.items():
+            logs = [np.array([math.log(v)]) for _, v, _ in lst]
+            sds = [max(math.log(iv[1] / iv[0]) / (2 * 1.96), 1e-6) for _, _, iv in lst]
+            mean, cov, ratio = combine(logs, [np.array([[sd ** 2]]) for sd in sds])
+            sd = math.sqrt(float(cov[0, 0]) * max(ratio, 1.0))
+            values[name] = float(math.exp(mean[0]))
+            intervals[name] = [float(math.exp(mean[0] - 1.96 * sd)), float(math.exp(mean[0] + 1.96 * sd))]
+            per_record[name] = {self.members[i].rec.path.name: float(v) for i, v, _ in lst}
+            why[name] = next(p.why for p in hw.parameters if p.role == role and p.name == name)
+            params[f"{first.roles[role]}.{name}"] = values[name]
+            if ratio > 1.0:
+                self.say(f"hardware identification: the records disagree on {name} (chi^2/dof {ratio:.2f}): its "
+                         "interval is widened by the Birge ratio")
+        label = ", ".join(f"{k} = {v:.4g} [{intervals[k][0]:.4g}, {intervals[k][1]:.4g}]" for k, v in values.items())
+        evs, reason, fracs, helds, lines_of = [], None, [], [], []
+        run_batch([(m.runner, params, self.full_s(m)) for m in self.members])
+        for m, base in zip(self.members, cur, strict=True):
+            lines = hw.evidence_lines(m, base)
+            ev = m.evaluate(params)
+            if len(lines) >= 2:  # aligned by the phases of the lines it predicts (as the stage does)
+                w = hw.weights(m, lines)
+                _, tau = hw.delay_free(hw.ratio(m, ev, lines), lines, w)
+                m.delay += tau
+                ev = m.evaluate(params)
+                frac, held = hw._explained(m, base, ev, lines, "fit"), hw._explained(m, base, ev, lines, "held")
+            else:
+                frac = held = 0.0
+            r = falsify.whole_record_reason(m, base, ev, nrmse_test=True, band_test=False) or \
+                falsify.band_error_reason(m, base, ev)
+            if r is None and (frac < 0 or held < 0):
+                r = (f"the identification lines' mismatch grows ({100 * frac:.0f} % explained in the fit window, "
+                     f"{100 * held:.0f} % held out)")
+            if r is not None and reason is None:
+                reason = f"{m.rec.path.name}: {r}"
+            evs.append(ev)
+            fracs.append(frac)
+            helds.append(held)
+            lines_of.append(lines)
+        if reason is not None:
+            for m, base in zip(self.members, cur, strict=True):
+                m.delay = base.delay
+            self.rejected.append({"label": "shared hardware identification", "name": "hardware_identification",
+                                  "values": values, "reason": reason, "signature_hz": []})
+            self.say(f"shared hardware identification {{{label}}} rejected: {reason}; the nominal values stay")
+            return cur
+        dbic = sum(ident.delta_bic for _, ident in outs if ident is not None)
+        names = [k for k in est]
+        nominal = {name: first.nominal(role, name) for role, name in names}
+        for m, lines, frac, held in zip(self.members, lines_of, fracs, helds, strict=True):
+            ident = Identification(names, nominal, values, intervals, dbic, frac, held, lines, why)
+            m.identified = [ident]
+        self.identified = [self.members[0].identified[0]]
+        self.identified[0].why = {**why}
+        self.per_record_identification = per_record
+        used = {i for lst in est.values() for i, _, _ in lst}
+        self.say(f"shared hardware identification: {{{label}}} from {len(used)} "
+                 f"record(s) (sum of the records' verified dBIC {dbic:+.1f}; lines' mismatch explained "
+                 + ", ".join(f"{100 * f:.0f} %/{100 * h:.0f} %" for f, h in zip(fracs, helds, strict=True))
+                 + " fit/held out)")
+        return evs
+
+    # --- candidates -------------------------------------------------------------------------------
+    def _options(self, cur, residual, lines, k_total) -> list[tuple[float, Candidate]]:
+        pending = []
+        for eff in self.members[0].candidates():
+            own = [eff.propose(m, c, r) for m, c, r in zip(self.members, cur, residual, strict=True)]
+            ref = next((p for p in own if p is not None), None)
+            if ref is None:
+                continue
+            props, shown = [], []
+            for m, c, p in zip(self.members, cur, own, strict=True):
+                same = p is not None and _same_fixed(p.fixed, ref.fixed)
+                # the effect's lines at this record's operating point, with the values another record chose
+                props.append(p if same else eff.at(m, c, ref.fixed))
+                shown.append(same)
+            pending.append((eff, props, shown, max(p.searched for p in own if p is not None)))
+        requests = []
+        for eff, props, _, _ in pending:
+            for m, c, p in zip(self.members, cur, props, strict=True):
+                if p is not None:
+                    p.data["_variants"] = eff.variants(m, p, c)
+                    requests += [(m.runner, v, m.fit_n / m.fs) for v in p.data["_variants"]]
+        run_batch(requests)  # every record's sensitivity runs of every candidate in one batch
+        options = []
+        for eff, props, shown, searched in pending:
+            cand = self._fit(eff, props, shown, cur, lines, k_total, searched)
+            if cand is not None:
+                dbic = criteria.joint_delta_bic(cand.predicted, cand.r_cur, k_total + cand.fit.k, k_total, searched)
+                options.append((dbic, cand))
+        live = {c.effect.label() for d, c in options if d <= -self.s.bic_threshold}
+        options = [o for o in options if not live.intersection(o[1].effect.after)]
+        options.sort(key=lambda o: o[0])
+        return options
+
+    def _fit(self, eff, props, shown, cur, lines, k_total, searched) -> Candidate | None:
+        fits, line_sets, r_cur, used = [], [], [], []
+        for i, (m, c, p) in enumerate(zip(self.members, cur, props, strict=True)):
+            ls = _merge(lines[i] + ([f for f in p.signature if m.s.f_min <= f <= m.f_hi] if p else []), m.tol_hz)
+            line_sets.append(ls)
+            r_cur.append(m.objective(c, ls))
+            f = None
+            if p is not None:
+                f = eff.fit(m, p, c, m.evaluate_many(p.data.pop("_variants")), ls)
+            fits.append(f)
+            if f is not None:
+                used.append(i)
+        if not any(shown[i] for i in used):
+            return None  # no record that shows the signature gave a fit
+        if isinstance(eff, LineEffect) and all("cov" in fits[i].data for i in used):
+            fit, pred = self._joint_line_fit(eff, props, fits, used, cur, line_sets)
+        else:
+            fit, pred = self._joint_values_fit(eff, props, fits, used, cur, line_sets, r_cur)
+        return Candidate(eff, props, [s and i in used for i, s in enumerate(shown)], fits, line_sets, r_cur, fit,
+                         searched, pred)
+
+    def _joint_line_fit(self, eff, props, fits, used, cur, line_sets):
+        """Coordinates combined by inverse covariance (module docstring); the objective predicted per record
+        from its own Jacobian on its line set."""
+        thetas = [fits[i].data["theta"] for i in used]
+        stat = [fits[i].data["cov"] for i in used]
+        theta, cov_stat, _ = combine(thetas, stat)
+        for _ in range(PPP_ITERATIONS):
+            # the transfer-path part is relative: evaluated at the joint value, not at each record's (a relative
+            # error scaled by the data biases the mean below every estimate: Peelle's pertinent puzzle)
+            theta, _, ratio = combine(thetas, [c + self.members[i].transfer_eps ** 2 * np.outer(theta, theta)
+                                               for i, c in zip(used, stat, strict=True)])
+        cov_stat = cov_stat * max(ratio, 1.0)
+        m0 = self.members[used[0]]
+        fixed = props[used[0]].fixed
+        p_eff, values, std = eff.from_coordinates(m0, theta, fixed, cov_stat)
+        pred = []
+        for i, (m, c) in enumerate(zip(self.members, cur, strict=True)):
+            f = fits[i]
+            if f is None:
+                pred.append(m.objective(c, line_sets[i]))  # not fitted here: verified only
+                continue
+            dth = theta - f.data["theta0"]
+            m0l = m.model_lines(c, line_sets[i])
+            pred.append(m.objective(c, line_sets[i], model_lines=np.abs(m0l + f.data["jl"] @ dth)))
+        per_record = {self.members[i].rec.path.name: fits[i].values for i in used}
+        fit = Fit({**cur[0].params, **p_eff}, values, len(theta), np.concatenate(pred), std,
+                  sum(fits[i].dof for i in used), min(self.members[i].transfer_eps for i in used),
+                  {"per_record": per_record, "birge_ratio": ratio})
+        return fit, pred
+
+    def _joint_values_fit(self, eff, props, fits, used, cur, line_sets, r_cur):
+        """A floor effect's values combined one by one (in ln for those fitted on a log scale); the objective
+        predicted from each record's own fit (its verification decides)."""
+        f0 = fits[used[0]]
+        unit = self.members[0].roles[eff.role]
+        values, std, logs, ratios = {}, {}, {}, []
+        for n in f0.values:
+            log = n in f0.data.get("log", {})
+            est, stat, rels = [], [], []
+            for i in used:
+                f = fits[i]
+                v = float(f.values[n])
+                rels.append(0.0 if n in f.data.get("frequencies", ()) else f.rel_model)
+                est.append(np.array([math.log(max(v, 1e-300)) if log else v]))
+                stat.append(f.data["log"][n] ** 2 if log else f.std.get(n, 0.0) ** 2)
+            mean, _, _ = combine(est, [np.array([[c + 1e-30]]) for c in stat])
+            for _ in range(PPP_ITERATIONS):  # a relative part at the joint value (see _joint_line_fit)
+                scale = 1.0 if log else float(mean[0]) ** 2
+                mean, cov, ratio = combine(est, [np.array([[c + r ** 2 * scale + 1e-30]]) for c, r in
+                                                 zip(stat, rels, strict=True)])
+            ratios.append(ratio)
+            sd = math.sqrt(float(cov[0, 0]) * max(ratio, 1.0))
+            if log:
+                values[n] = float(math.exp(mean[0]))
+                logs[n] = sd
+                std[n] = values[n] * sd
+            else:
+                values[n] = float(mean[0])
+                std[n] = sd
+        params = {**cur[0].params, **props[used[0]].fixed, **{f"{unit}.{n}": v for n, v in values.items()}}
+        pred = [fits[i].predicted if fits[i] is not None else r_cur[i] for i in range(len(self.members))]
+        data = {"per_record": {self.members[i].rec.path.name: fits[i].values for i in used},
+                "birge_ratio": max(ratios) if ratios else 1.0,
+                **{k: v for k, v in f0.data.items() if k == "frequencies"}}
+        if logs:
+            data["log"] = logs
+        # the total uncertainty is in std (or data["log"]): no transfer part on top
+        return Fit(params, values, f0.k, np.concatenate(pred), std, sum(fits[i].dof for i in used), 0.0, data), pred
+
+    # --- verification -----------------------------------------------------------------------------
+    def _verify(self, rnd: int, cand: Candidate, cur: list[Evaluation], k_total: int):
+        """Full-length runs of the joint fit on every record, and the falsification tests (module docstring)."""
+        eff, fit = cand.effect, cand.fit
+        reason, evs = None, []
+        for m in self.members:
+            r = falsify.out_of_bounds(eff.bounds(m), fit.values)
+            if r is not None:
+                reason = f"{m.rec.path.name}: {r}"
+                break
+        dbic = math.nan
+        if reason is None:
+            evs = self.evaluate_all(fit.params, align=not eff.locked)
+            new = [m.objective(ev, ls) for m, ev, ls in zip(self.members, evs, cand.lines, strict=True)]
+            dbic = criteria.joint_delta_bic(new, cand.r_cur, k_total + fit.k, k_total, cand.searched)
+            if dbic > -self.s.bic_threshold:
+                reason = f"verified joint dBIC {dbic:+.1f} does not pay for its {fit.k} parameters"
+        fracs = [0.0] * len(self.members)
+        helds = [0.0] * len(self.members)
+        for i, m in enumerate(self.members):
+            if reason is not None:
+                break
+            c, p, ev = cur[i], cand.props[i], evs[i]
+            r = None
+            if cand.shown[i]:
+                fracs[i], helds[i] = falsify.held_out(m, p, c, ev, cand.lines[i])
+                r = falsify.held_out_reason(fracs[i], helds[i], self.s.held_out_ratio)
+                if r is None and eff.locked:
+                    r = falsify.phase_lock_reason(m, p, c, self.s.min_phase_coherence)
+                if r is None:
+                    r = eff.check(m, p, cand.fits[i], c, ev)
+            r = r or falsify.whole_record_reason(m, c, ev, eff.nrmse_test)
+            if r is not None:
+                reason = f"{m.rec.path.name}: {r}"
+        per = "; ".join(f"{k}: {_short(v)}" for k, v in fit.data.get("per_record", {}).items())
+        if reason is not None:
+            entry = {"label": eff.label(), "name": eff.name, "values": fit.values, "reason": reason,
+                     "per_record": fit.data.get("per_record", {})}
+            self.rejected.append({**entry, "signature_hz": {m.rec.path.name: [float(x) for x in p.signature]
+                                                           for m, p in zip(self.members, cand.props, strict=True)
+                                                           if p is not None}})
+            for m, p in zip(self.members, cand.props, strict=True):
+                m.rejected.append({**entry, "signature_hz": [float(x) for x in p.signature] if p else []})
+            self.say(f"round {rnd}: {eff.label()} {_short(fit.values)} (records alone: {per}) rejected: {reason}")
+            return None
+        shown = [i for i, s in enumerate(cand.shown) if s]
+        frac = float(np.mean([fracs[i] for i in shown]))
+        held = float(np.mean([helds[i] for i in shown]))
+        self.say(f"round {rnd}: {'corrected' if cand.props[shown[0]].update else 'added'} {eff.label()} "
+                 f"{_short(fit.values)} (records alone: {per}; verified joint dBIC {dbic:+.1f}, Birge ratio "
+                 f"{fit.data.get('birge_ratio', 1.0):.2f})")
+        accs = []
+        for i, p in enumerate(cand.props):
+            prop = p if p is not None else Proposal(eff, [], dict(cand.props[shown[0]].fixed),
+                                                    update=cand.props[shown[0]].update)
+            accs.append(Accepted(prop, fit, dbic, fracs[i] if cand.shown[i] else frac,
+                                 helds[i] if cand.shown[i] else held))
+        return accs, evs
+
+
+def _same_fixed(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(abs(float(a[k]) - float(b[k])) <= 1e-9 * max(1.0, abs(float(b[k])))
+                                        for k in a)
+
+
+def _merge(freqs: list[float], tol: float) -> list[float]:
+    out: list[float] = []
+    for fr in sorted(freqs):
+        if not out or fr - out[-1] > tol:
+            out.append(fr)
+    return out
+
+
+def _short(values: dict) -> str:
+    return "{" + ", ".join(f"{k} = {v:.4g}" for k, v in values.items()) + "}"
