@@ -37,8 +37,13 @@ def build_campaign(camp: Campaign) -> dict:
     updates = []
     own = getattr(camp, "per_record_identification", {})
     for u in per[0]["parameter_updates"]:
-        extra = {"per_record": own.get(u["parameter"], {})} if u["label"] == "hardware_identification" else \
-            {"per_record": by_label[u["label"]].fit.data.get("per_record", {})} if u["label"] in by_label else {}
+        if u["label"] == "hardware_identification":
+            extra = {"per_record": own.get(u["parameter"], {})}
+        elif u["label"] in by_label:  # a correction an effect made (the detent): each record's own value of it
+            extra = {"per_record": {r: vals.get(u["parameter"]) for r, vals in
+                                    by_label[u["label"]].fit.data.get("per_record", {}).items()}}
+        else:
+            extra = {}
         u = {**u, **extra}
         u.pop("evidence_hz", None)
         updates.append(u)
@@ -106,7 +111,7 @@ def campaign_markdown(rep: dict, path: Path) -> None:
                   "every record.")
     md += ["", "## Parameters corrected, shared (value [95 % interval]; each record's own estimate)", ""]
     for u in rep["parameter_updates"]:
-        own = ", ".join(f"{r}: {v:.4g}" for r, v in u.get("per_record", {}).items())
+        own = ", ".join(f"{r}: {v:.4g}" for r, v in u.get("per_record", {}).items() if v is not None)
         md.append(f"- `{u['unit']}.{u['parameter']}`: {u['before']:.4g} -> {u['after']:.4g}"
                   f"{_u(u.get('parameter_unit'))}{_iv(u['interval'])} ({u['reason']})"
                   + (f"; records alone: {own}" if own else ""))
