@@ -8,10 +8,10 @@ delay, windows and model runner: what is per record) and makes every decision on
 
 - **shared**: the hardware's parameter updates, the effects and their sizes (one parameter set,
   ``cur.params``, the same in every record's evaluation);
-- **hardware identification** (:mod:`.identify`) runs on each record; a parameter identified on
-  several records takes their inverse-variance mean in ``ln(value)`` (its interval widened by the
-  Birge ratio when the records disagree beyond their intervals), and the shared update is kept only
-  if on every record it reduces the identification lines' mismatch and worsens no whole-record error;
+- **hardware identification** (:mod:`.identify`, ``stage_many``): the records' weighted line
+  residuals are stacked into one fit of the shared parameters, with one facility-delay nuisance per
+  record; after an effect is accepted its coordinates are refitted jointly with the hardware on the
+  same stacked evidence (each record's effect lines included), as a single-record correlation does;
 - **candidates** are proposed from any record; a line effect is then fitted on every record whose
   band holds its signature, at that record's orders (:meth:`cosim.correlation.effects.Effect.at`),
   and its values chosen in another record (a bearing order) are taken as they are;
@@ -28,10 +28,8 @@ delay, windows and model runner: what is per record) and makes every decision on
   bounds at each operating point, held-out part, phase lock, the effect's own check), and the
   whole-record errors on every record: an effect must explain each record at its own operating point.
 
-Left out of the campaign: the joint refit of an accepted effect with the hardware's parameters
-(``HardwareIdentification.joint``, per record in a single-record correlation) and the chord-step
-refinement of a line effect (:meth:`Effect.refine`): the records' own operating points take their
-place.
+Left out of the campaign: the chord-step refinement of a line effect (:meth:`Effect.refine`) before
+its verification; the joint refit with the hardware that follows an acceptance refines it.
 """
 
 from __future__ import annotations
@@ -227,6 +225,8 @@ class Campaign:
                 m.delay = ev.delay
             k_total += accs[0].fit.k
             cur = evs
+            if s.identify:  # the effect's own lines carry the transfer near a resonance: refit with the hardware
+                cur = self._identify(cur, accs)
             self.phase_done(f"round {rnd}", f"{summary}; kept {accs[0].proposal.effect.label()}")
         for m, c in zip(self.members, cur, strict=True):
             m.final = c
@@ -234,79 +234,20 @@ class Campaign:
         return cur
 
     # --- hardware identification ------------------------------------------------------------------
-    def _identify(self, cur: list[Evaluation]) -> list[Evaluation]:
-        """Each record's identification, combined into one shared update (module docstring)."""
-        hw = HardwareIdentification()
-        outs = [hw.run(m, c) for m, c in zip(self.members, cur, strict=True)]
-        est: dict[tuple[str, str], list[tuple[int, float, list[float]]]] = {}
-        for i, (_, ident) in enumerate(outs):
-            for role, name in (ident.names if ident is not None else []):
-                est.setdefault((role, name), []).append((i, ident.after[name], ident.intervals[name]))
-        if not est:
-            self.say("hardware identification: no record identified a parameter; the nominal values stay")
+    def _identify(self, cur: list[Evaluation], accs: list[Accepted] | None = None) -> list[Evaluation]:
+        """The hardware identification stage on all the records at once (before any effect), or the joint
+        refit of an accepted effect with the hardware (``accs``): one parameter set, each record's lines and
+        delay (:meth:`cosim.correlation.identify.HardwareIdentification.stage_many`)."""
+        if accs is not None and accs[0].proposal.effect.coordinates(
+                self.members[0], {**cur[0].params, **accs[0].proposal.fixed}) is None:
             return cur
-        first = self.members[0]
-        values, intervals, per_record, why = {}, {}, {}, {}
-        params = dict(cur[0].params)
-        for (role, name), lst in est.items():
-            logs = [np.array([math.log(v)]) for _, v, _ in lst]
-            sds = [max(math.log(iv[1] / iv[0]) / (2 * 1.96), 1e-6) for _, _, iv in lst]
-            mean, cov, ratio = combine(logs, [np.array([[sd ** 2]]) for sd in sds])
-            sd = math.sqrt(float(cov[0, 0]) * max(ratio, 1.0))
-            values[name] = float(math.exp(mean[0]))
-            intervals[name] = [float(math.exp(mean[0] - 1.96 * sd)), float(math.exp(mean[0] + 1.96 * sd))]
-            per_record[name] = {self.members[i].rec.path.name: float(v) for i, v, _ in lst}
-            why[name] = next(p.why for p in hw.parameters if p.role == role and p.name == name)
-            params[f"{first.roles[role]}.{name}"] = values[name]
-            if ratio > 1.0:
-                self.say(f"hardware identification: the records disagree on {name} (chi^2/dof {ratio:.2f}): its "
-                         "interval is widened by the Birge ratio")
-        label = ", ".join(f"{k} = {v:.4g} [{intervals[k][0]:.4g}, {intervals[k][1]:.4g}]" for k, v in values.items())
-        evs, reason, fracs, helds, lines_of = [], None, [], [], []
-        run_batch([(m.runner, params, self.full_s(m)) for m in self.members])
-        for m, base in zip(self.members, cur, strict=True):
-            lines = hw.evidence_lines(m, base)
-            ev = m.evaluate(params)
-            if len(lines) >= 2:  # aligned by the phases of the lines it predicts (as the stage does)
-                w = hw.weights(m, lines)
-                _, tau = hw.delay_free(hw.ratio(m, ev, lines), lines, w)
-                m.delay += tau
-                ev = m.evaluate(params)
-                frac, held = hw._explained(m, base, ev, lines, "fit"), hw._explained(m, base, ev, lines, "held")
-            else:
-                frac = held = 0.0
-            r = falsify.whole_record_reason(m, base, ev, nrmse_test=True, band_test=False) or \
-                falsify.band_error_reason(m, base, ev)
-            if r is None and (frac < 0 or held < 0):
-                r = (f"the identification lines' mismatch grows ({100 * frac:.0f} % explained in the fit window, "
-                     f"{100 * held:.0f} % held out)")
-            if r is not None and reason is None:
-                reason = f"{m.rec.path.name}: {r}"
-            evs.append(ev)
-            fracs.append(frac)
-            helds.append(held)
-            lines_of.append(lines)
-        if reason is not None:
-            for m, base in zip(self.members, cur, strict=True):
-                m.delay = base.delay
-            self.rejected.append({"label": "shared hardware identification", "name": "hardware_identification",
-                                  "values": values, "reason": reason, "signature_hz": []})
-            self.say(f"shared hardware identification {{{label}}} rejected: {reason}; the nominal values stay")
+        evs, idents = HardwareIdentification().stage_many(self.members, cur, accs, say=self.say)
+        if idents is None:
             return cur
-        dbic = sum(ident.delta_bic for _, ident in outs if ident is not None)
-        names = [k for k in est]
-        nominal = {name: first.nominal(role, name) for role, name in names}
-        for m, lines, frac, held in zip(self.members, lines_of, fracs, helds, strict=True):
-            ident = Identification(names, nominal, values, intervals, dbic, frac, held, lines, why)
-            m.identified = [ident]
-        self.identified = [self.members[0].identified[0]]
-        self.identified[0].why = {**why}
-        self.per_record_identification = per_record
-        used = {i for lst in est.values() for i, _, _ in lst}
-        self.say(f"shared hardware identification: {{{label}}} from {len(used)} "
-                 f"record(s) (sum of the records' verified dBIC {dbic:+.1f}; lines' mismatch explained "
-                 + ", ".join(f"{100 * f:.0f} %/{100 * h:.0f} %" for f, h in zip(fracs, helds, strict=True))
-                 + " fit/held out)")
+        for m, ev, ident in zip(self.members, evs, idents, strict=True):
+            m.identified.append(ident)
+            m.delay = ev.delay
+        self.identified.append(idents[0])
         return evs
 
     # --- candidates -------------------------------------------------------------------------------

@@ -35,11 +35,8 @@ def build_campaign(camp: Campaign) -> dict:
              "per_record": a.fit.data.get("per_record", {}), "birge_ratio": a.fit.data.get("birge_ratio", 1.0)}
         effects.append(e)
     updates = []
-    own = getattr(camp, "per_record_identification", {})
     for u in per[0]["parameter_updates"]:
-        if u["label"] == "hardware_identification":
-            extra = {"per_record": own.get(u["parameter"], {})}
-        elif u["label"] in by_label:  # a correction an effect made (the detent): each record's own value of it
+        if u["label"] in by_label:  # a correction an effect made (the detent): each record's own value of it
             extra = {"per_record": {r: vals.get(u["parameter"]) for r, vals in
                                     by_label[u["label"]].fit.data.get("per_record", {}).items()}}
         else:

@@ -88,7 +88,7 @@ class SubsetFit:
     subset: tuple[int, ...]
     x: np.ndarray            # ln(value / current value) of the subset's parameters
     extra: np.ndarray        # steps of the effect's coordinates
-    tau: float               # s, residual delay
+    tau: float | np.ndarray  # s, residual delay (one per record when ``dcol`` has a column per record)
     resid: np.ndarray        # weighted residuals after the fit (linearised)
     bic: float
     cov: np.ndarray          # covariance of (x, extra) (statistical, from the weighted Jacobian)
@@ -110,7 +110,8 @@ def fit_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[
     ----------
     jac : (m, p) weighted Jacobian per unit ln(parameter).
     r0 : (m,) weighted residuals of the current model.
-    dcol : (m,) weighted Jacobian column of the delay (per ms).
+    dcol : (m,) weighted Jacobian column of the delay (per ms), or (m, R): one column per record of a
+        campaign (each record has its own facility delay).
     subset : indices of the parameters fitted (others stay).
     lo, hi : (p,) bounds of ln(value / current value).
     extra : (m, q) weighted Jacobian of coordinates always fitted, unbounded (an effect's), or None.
@@ -121,8 +122,9 @@ def fit_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[
     a = np.column_stack([jac[:, sub], ex, dcol])
     k = a.shape[1]
     q = ex.shape[1]
-    lb = np.concatenate([lo[sub], np.full(q, -np.inf), [-5.0]])
-    ub = np.concatenate([hi[sub], np.full(q, np.inf), [5.0]])
+    nd = 1 if np.ndim(dcol) == 1 else dcol.shape[1]  # delay nuisances: one per record
+    lb = np.concatenate([lo[sub], np.full(q, -np.inf), [-5.0] * nd])
+    ub = np.concatenate([hi[sub], np.full(q, np.inf), [5.0] * nd])
     x0 = np.clip(np.zeros(k), lb + 1e-9, ub - 1e-9)
     sol = optimize.least_squares(lambda x: r0 + a @ x, x0, jac=lambda x: a, bounds=(lb, ub), loss=loss,
                                  f_scale=ROBUST_SCALE, method="trf")
@@ -137,8 +139,8 @@ def fit_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[
     span = hi[sub] - lo[sub]
     xs = sol.x[:ns]
     on = bool(np.any((xs - lo[sub] < falsify.ON_BOUND * span) | (hi[sub] - xs < falsify.ON_BOUND * span)))
-    return SubsetFit(tuple(sub), xs, sol.x[ns:ns + q], float(sol.x[-1]) * 1e-3, res, criteria.bic(res, k),
-                     cov[:-1, :-1], dof, on)
+    tau = float(sol.x[-1]) * 1e-3 if nd == 1 and np.ndim(dcol) == 1 else sol.x[-nd:] * 1e-3
+    return SubsetFit(tuple(sub), xs, sol.x[ns:ns + q], tau, res, criteria.bic(res, k), cov[:-nd, :-nd], dof, on)
 
 
 def best_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -162,21 +164,23 @@ def best_subset(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, lo: np.ndarra
 
 
 def jackknife_var(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tuple[int, ...], lo: np.ndarray,
-                  hi: np.ndarray, extra: np.ndarray | None, loss: str) -> np.ndarray:
+                  hi: np.ndarray, extra: np.ndarray | None, loss: str, groups: np.ndarray | None = None) -> np.ndarray:
     """Leave-one-line-out (jackknife) variance of the fitted ``(x, extra)``: ``(n-1)/n sum (t_i - t_mean)^2``.
 
     The statistical covariance treats the lines' errors as independent noise; a model-form error is
     not noise (the emulated hardware's friction law or damping law moves some lines and not others),
     and a parameter is only as certain as the lines agree on it.  Rows ``i`` and ``i + n`` of the
-    residual vector are line ``i``'s log-amplitude and phase.
+    residual vector are line ``i``'s log-amplitude and phase; ``groups`` (a line index per row) says
+    which rows are one line where the residuals of several records are stacked.
     """
-    n = len(r0) // 2
+    if groups is None:
+        groups = np.tile(np.arange(len(r0) // 2), 2)
+    n = int(groups.max()) + 1 if len(groups) else 0
     if n < 3:
         return np.full(len(subset) + (0 if extra is None else extra.shape[1]), np.inf)
     fits = []
     for i in range(n):
-        keep = np.ones(2 * n, dtype=bool)
-        keep[[i, i + n]] = False
+        keep = groups != i
         f = fit_subset(jac[keep], r0[keep], dcol[keep], subset, lo, hi, None if extra is None else extra[keep], loss)
         fits.append(np.concatenate([f.x, f.extra]))
     t = np.asarray(fits)
@@ -327,84 +331,126 @@ class HardwareIdentification:
 
     def _stage(self, ctx: Correlator, cur: Evaluation, acc: Accepted | None
                ) -> tuple[Evaluation, Identification | None]:
-        what = "hardware identification" if acc is None else f"joint refit with {acc.proposal.effect.label()}"
-        params = self.identified_parameters(ctx)
-        lines = self.evidence_lines(ctx, cur)
-        if acc is not None:  # the effect's own lines, where the record shows them
-            sig = [f for f in acc.proposal.signature if ctx.s.f_min <= f <= ctx.f_hi]
-            d = np.abs(ctx.record_lines(sig)) if sig else np.array([])
-            for f, a in zip(sig, d, strict=True):
-                if a > 10 * float(ctx.line_floor([f])[0]) and all(abs(f - g) > ctx.tol_hz for g in lines):
-                    lines.append(f)
-            lines.sort()
-        if len(lines) < MIN_LINES or not params:
-            ctx.say(f"{what}: {len(lines)} lines the model predicts (< {MIN_LINES}): not identified")
-            return cur, None
-        w = self.weights(ctx, lines)
-        dcol = delay_column(np.asarray(lines), w)
-        q0 = self.ratio(ctx, cur, lines)
-        tau0 = best_delay(q0, lines, w)  # phases wrap: the linear delay column only refines this
-        r0 = self.residual(q0, lines, w, tau0)
-        keys = [f"{ctx.roles[p.role]}.{p.name}" for p in params]
-        cur_v = np.array([ctx.value(p.role, p.name, cur.params) for p in params])
-        nom = np.array([ctx.nominal(p.role, p.name) for p in params])
+        evs, idents = self.stage_many([ctx], [cur], None if acc is None else [acc])
+        return evs[0], (idents[0] if idents else None)
+
+    def stage_many(self, ctxs: list[Correlator], curs: list[Evaluation], accs: list[Accepted] | None,
+                   say=None) -> tuple[list[Evaluation], list[Identification] | None]:
+        """The stage on one record or on the records of a test campaign (:mod:`cosim.correlation.campaign`).
+
+        The records share the parameters (``curs[i].params`` are one set) and the effect (``accs[i]``:
+        the same effect and fit at each record's operating point); each has its own lines, weights and
+        facility delay (a delay column per record).  Their weighted residuals are stacked into one fit;
+        the verified criterion, the held-out share (pooled) and the whole-record errors of every record
+        decide.  Returns each record's evaluation and identification, or ``curs`` and None.
+        """
+        ctx0, cur0 = ctxs[0], curs[0]
+        acc0 = accs[0] if accs else None
+        say = say or ctx0.say
+        many = len(ctxs) > 1
+        what = "hardware identification" if acc0 is None else f"joint refit with {acc0.proposal.effect.label()}"
+        params = self.identified_parameters(ctx0)
+        all_lines = []
+        for i, (ctx, cur) in enumerate(zip(ctxs, curs, strict=True)):
+            lines = self.evidence_lines(ctx, cur)
+            if accs is not None:  # the effect's own lines, where the record shows them
+                sig = [f for f in accs[i].proposal.signature if ctx.s.f_min <= f <= ctx.f_hi]
+                d = np.abs(ctx.record_lines(sig)) if sig else np.array([])
+                for f, a in zip(sig, d, strict=True):
+                    if a > 10 * float(ctx.line_floor([f])[0]) and all(abs(f - g) > ctx.tol_hz for g in lines):
+                        lines.append(f)
+                lines.sort()
+            all_lines.append(lines)
+        total = sum(len(x) for x in all_lines)
+        if total < MIN_LINES or not params:
+            say(f"{what}: {total} lines the model predicts (< {MIN_LINES}): not identified")
+            return curs, None
+        use = [i for i, x in enumerate(all_lines) if len(x) >= 2]  # a record's delay needs two lines' phases
+        W, DC, Q0, T0, R0 = {}, {}, {}, {}, {}
+        for i in use:
+            ctx, lines = ctxs[i], all_lines[i]
+            W[i] = self.weights(ctx, lines)
+            DC[i] = delay_column(np.asarray(lines), W[i])
+            Q0[i] = self.ratio(ctx, curs[i], lines)
+            T0[i] = best_delay(Q0[i], lines, W[i])  # phases wrap: the linear delay column only refines this
+            R0[i] = self.residual(Q0[i], lines, W[i], T0[i])
+        keys = [f"{ctx0.roles[p.role]}.{p.name}" for p in params]
+        cur_v = np.array([ctx0.value(p.role, p.name, cur0.params) for p in params])
+        nom = np.array([ctx0.nominal(p.role, p.name) for p in params])
         steps = np.array([p.step for p in params])
-        variants = self.sensitivity_variants(ctx, cur.params)
+        variants = self.sensitivity_variants(ctx0, cur0.params)
         theta, csteps, eff = np.zeros(0), [], None
-        if acc is not None:
-            eff, prop = acc.proposal.effect, acc.proposal
-            theta, csteps = eff.coordinates(ctx, {**cur.params, **prop.fixed})
-            variants += eff.variants(ctx, prop, cur)
-        evs = ctx.evaluate_many(variants)
-        cols = [self.residual(self.ratio(ctx, e, lines) / q0, lines, w) for e in evs]  # changes, wrap-free
-        jac = np.column_stack([c / st for c, st in zip(cols[:len(params)], steps, strict=True)])
-        extra = np.column_stack([c / st for c, st in zip(cols[len(params):], csteps, strict=True)]) \
-            if acc is not None else None
+        if acc0 is not None:
+            eff, prop = acc0.proposal.effect, acc0.proposal
+            theta, csteps = eff.coordinates(ctx0, {**cur0.params, **prop.fixed})
+            variants += eff.variants(ctx0, prop, cur0)
+        evs_of = self._fit_runs(ctxs, use, variants)
+        jacs, extras = [], []
+        for i in use:
+            lines = all_lines[i]
+            cols = [self.residual(self.ratio(ctxs[i], e, lines) / Q0[i], lines, W[i]) for e in evs_of[i]]
+            jacs.append(np.column_stack([c / st for c, st in zip(cols[:len(params)], steps, strict=True)]))
+            if acc0 is not None:
+                extras.append(np.column_stack([c / st for c, st in zip(cols[len(params):], csteps, strict=True)]))
+        jac = jacs[0] if not many else np.vstack(jacs)
+        extra = (extras[0] if not many else np.vstack(extras)) if acc0 is not None else None
+        r0 = R0[use[0]] if not many else np.concatenate([R0[i] for i in use])
+        dcol = DC[use[0]] if not many else _block_columns([DC[i] for i in use])
+        groups = None if not many else _line_groups([len(all_lines[i]) for i in use])
         lo = np.log(nom * np.array([p.bounds[0] for p in params]) / cur_v)
         hi = np.log(nom * np.array([p.bounds[1] for p in params]) / cur_v)
         # before any effect, a line an undeclared effect moves is an outlier of the transfer (robust loss); in
         # the joint refit the effect's lines are modelled, and the criterion is on the squares it minimises
-        loss = "soft_l1" if acc is None else "linear"
+        loss = "soft_l1" if acc0 is None else "linear"
         hw_std: dict = {}
-        if acc is not None:
+        if acc0 is not None:
             # the effect's size is read through the hardware's transfer: its interval includes what the
             # parameters the record leaves open allow (marginalised, whether or not any is updated below)
-            known = {n: iv for ident in ctx.identified for n, iv in ident.intervals.items()}
+            known = {n: iv for ident in ctx0.identified for n, iv in ident.intervals.items()}
             prior = np.array([prior_sigma(p, known.get(p.name)) for p in params])
-            _, _, hw_std = eff.from_coordinates(ctx, theta, acc.proposal.fixed,
+            _, _, hw_std = eff.from_coordinates(ctx0, theta, acc0.proposal.fixed,
                                                 marginal_cov(jac, extra, dcol, r0, prior))
-            widen(acc.fit, hw_std)
+            widen(acc0.fit, hw_std)
         base, best = best_subset(jac, r0, dcol, lo, hi, extra, loss)
         # the linearised prediction ranks and gates (its first-order step over +-20 % is rough); the verified
         # criterion, after the chord steps, pays the look-elsewhere term of the subset search too
-        ctx.say(f"{what} on {len(lines)} lines {[round(f, 2) for f in lines]} Hz: predicted dBIC "
-                f"{best.bic - base.bic:+.1f} for {[params[i].name for i in best.subset]}")
-        if not best.subset or best.bic - base.bic > -ctx.s.bic_threshold:
-            ctx.say(f"{what}: no nominal parameter pays for itself; they stay")
-            return cur, None
+        shown = [round(f, 2) for f in all_lines[0]] if not many else [len(all_lines[i]) for i in use]
+        say(f"{what} on {total} lines {shown}{' Hz' if not many else ' per record'}: predicted dBIC "
+            f"{best.bic - base.bic:+.1f} for {[params[i].name for i in best.subset]}")
+        if not best.subset or best.bic - base.bic > -ctx0.s.bic_threshold:
+            say(f"{what}: no nominal parameter pays for itself; they stay")
+            return curs, None
         sub = list(best.subset)
         x, e, tau = best.x.copy(), best.extra.copy(), best.tau
         q = len(theta)
+        nd = len(use) if many else 1
 
         def assemble(x, e):
-            out = {**cur.params, **{keys[i]: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}}
+            out = {**cur0.params, **{keys[i]: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}}
             if eff is not None:
-                out.update(eff.from_coordinates(ctx, theta + e, acc.proposal.fixed)[0])
+                out.update(eff.from_coordinates(ctx0, theta + e, acc0.proposal.fixed)[0])
             return out
 
         # chord steps with the first Jacobian: the transfer is not linear over +-20 % of Km
         a = np.column_stack([jac[:, sub], extra, dcol]) if extra is not None else np.column_stack([jac[:, sub], dcol])
         for _ in range(2):
-            r = self.residual(self.ratio(ctx, ctx.evaluate_many([assemble(x, e)])[0], lines), lines, w, tau0 + tau)
-            lb = np.concatenate([lo[sub] - x, np.full(q, -np.inf), [-5.0]])
-            ub = np.concatenate([hi[sub] - x, np.full(q, np.inf), [5.0]])
+            evs_now = self._fit_runs(ctxs, use, [assemble(x, e)])
+            if many:
+                r = np.concatenate([self.residual(self.ratio(ctxs[i], evs_now[i][0], all_lines[i]), all_lines[i],
+                                                  W[i], T0[i] + tau[k]) for k, i in enumerate(use)])
+            else:
+                i = use[0]
+                r = self.residual(self.ratio(ctxs[i], evs_now[i][0], all_lines[i]), all_lines[i], W[i], T0[i] + tau)
+            lb = np.concatenate([lo[sub] - x, np.full(q, -np.inf), [-5.0] * nd])
+            ub = np.concatenate([hi[sub] - x, np.full(q, np.inf), [5.0] * nd])
             sol = optimize.least_squares(lambda z, r=r: r + a @ z, np.clip(np.zeros(a.shape[1]), lb + 1e-9,
                                          ub - 1e-9), jac=lambda z: a, bounds=(lb, ub), loss=loss,
                                          f_scale=ROBUST_SCALE)
             x, e = x + sol.x[:len(sub)], e + sol.x[len(sub):len(sub) + q]
-            tau += 1e-3 * sol.x[-1]
-            if np.all(np.abs(sol.x[:len(sub)]) < 0.005) and np.all(np.abs(sol.x[len(sub):-1]) <= 0.02 * np.maximum(
-                    np.abs(theta + e), np.asarray(csteps) * 0.05)):
+            tau = tau + 1e-3 * sol.x[-nd:] if many else tau + 1e-3 * sol.x[-1]
+            if np.all(np.abs(sol.x[:len(sub)]) < 0.005) and np.all(np.abs(sol.x[len(sub):len(sub) + q]) <= 0.02 *
+                                                                   np.maximum(np.abs(theta + e),
+                                                                              np.asarray(csteps) * 0.05)):
                 break
         values = {params[i].name: float(cur_v[i] * math.exp(x[j])) for j, i in enumerate(sub)}
         new = assemble(x, e)
@@ -414,70 +460,130 @@ class HardwareIdentification:
         eff_values, eff_std = {}, {}
         if eff is not None:
             cov_e = best.cov[len(sub):, len(sub):].copy()
-            jk = jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss)[len(sub):]
+            jk = jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss, groups)[len(sub):]
             # scale the coordinates' covariance so that no diagonal term is below the lines' disagreement
             scale = float(np.max(jk / np.maximum(np.diag(cov_e), 1e-300))) if len(jk) else 1.0
             cov_e *= max(scale, 1.0)
-            _, eff_values, eff_std = eff.from_coordinates(ctx, theta + e, acc.proposal.fixed, cov_e)
-            reason = reason or falsify.out_of_bounds(eff.bounds(ctx), eff_values)
-        ev = None
+            _, eff_values, eff_std = eff.from_coordinates(ctx0, theta + e, acc0.proposal.fixed, cov_e)
+            for ctx in ctxs:
+                reason = reason or falsify.out_of_bounds(eff.bounds(ctx), eff_values)
+        evs = list(curs)
+        frac = held = 0.0
         if reason is None:
-            # aligned by the phases of the lines it predicts, not by cross-correlation: a strong line the
-            # model still lacks (the effect not yet fitted) would pull a cross-correlation off
-            ev = ctx.evaluate(new)
-            after_fit, tau_ev = self.delay_free(self.ratio(ctx, ev, lines), lines, w)
-            old_delay, ctx.delay = ctx.delay, ctx.delay + tau_ev
-            ev = ctx.evaluate(new)  # the same run (cached), sampled at the delay the lines give
-            ctx.delay = old_delay
-            before_fit, _ = self.delay_free(q0, lines, w)
-            dbic = criteria.bic(after_fit, len(sub) + q + 1) - criteria.bic(before_fit, q + 1) + \
+            evs, after_fit, before_fit = self._verified(ctxs, use, new, all_lines, W, Q0)
+            dbic = criteria.bic(after_fit, len(sub) + q + nd) - criteria.bic(before_fit, q + nd) + \
                 subset_search(len(params), len(sub))
-            if dbic > -ctx.s.bic_threshold:
+            if dbic > -ctx0.s.bic_threshold:
                 reason = (f"verified dBIC {dbic:+.1f} (look-elsewhere over the subsets included) does not pay for "
                           f"its {len(sub)} parameters")
         if reason is None:
-            frac = self._explained(ctx, cur, ev, lines, "fit")
-            held = self._explained(ctx, cur, ev, lines, "held")
-            if frac <= 0 or held < ctx.s.held_out_ratio * frac:
+            frac = _share(sum(self._mismatch(ctxs[i], curs[i], evs[i], all_lines[i], "fit") for i in use))
+            held = _share(sum(self._mismatch(ctxs[i], curs[i], evs[i], all_lines[i], "held") for i in use))
+            if frac <= 0 or held < ctx0.s.held_out_ratio * frac:
                 reason = (f"it explains {100 * held:.0f} % of the lines' mismatch on the held-out part against "
                           f"{100 * frac:.0f} % in the fit window: it does not carry")
-        if reason is None:
-            reason = falsify.whole_record_reason(ctx, cur, ev, nrmse_test=True, band_test=False) or \
-                falsify.band_error_reason(ctx, cur, ev)
+        for ctx, cur, ev in zip(ctxs, curs, evs, strict=True):
+            if reason is None:
+                r = falsify.whole_record_reason(ctx, cur, ev, nrmse_test=True, band_test=False) or \
+                    falsify.band_error_reason(ctx, cur, ev)
+                reason = None if r is None else (f"{ctx.rec.path.name}: {r}" if many else r)
         label = ", ".join(f"{k} = {v:.4g}" for k, v in {**values, **eff_values}.items())
         if reason is not None:
-            ctx.rejected.append({"label": what, "name": "hardware_identification", "values": values,
-                                 "reason": reason, "signature_hz": []})
-            ctx.say(f"{what} {{{label}}} rejected: {reason}")
-            return cur, None
+            for ctx in ctxs:
+                ctx.rejected.append({"label": what, "name": "hardware_identification", "values": values,
+                                     "reason": reason, "signature_hz": []})
+            say(f"{what} {{{label}}} rejected: {reason}")
+            return curs, None
         t = float(stats.t.ppf(0.975, best.dof))
         # the larger of the statistical variance and the lines' disagreement (jackknife over the lines)
-        var = np.maximum(np.diag(best.cov), jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss))
+        var = np.maximum(np.diag(best.cov), jackknife_var(jac, r0, dcol, best.subset, lo, hi, extra, loss, groups))
         intervals = {}
         for j, i in enumerate(sub):
             half = t * math.sqrt(max(float(var[j]), 0.0))
             v = values[params[i].name]
             intervals[params[i].name] = [v * math.exp(-half), v * math.exp(half)]
-        if acc is not None:  # the effect now carries the joint fit's values and uncertainty
-            f = acc.fit
+        if acc0 is not None:  # the effect now carries the joint fit's values and uncertainty
+            f = acc0.fit
             f.params, f.values, f.std, f.dof = new, {**f.values, **eff_values}, {**f.std, **eff_std}, best.dof
             widen(f, hw_std)
-        ident = Identification([(params[i].role, params[i].name) for i in sub],
-                               {params[i].name: float(nom[i]) for i in sub}, values, intervals, dbic, frac, held,
-                               lines, {params[i].name: params[i].why for i in sub})
+        idents = [Identification([(params[i].role, params[i].name) for i in sub],
+                                 {params[i].name: float(nom[i]) for i in sub}, values, intervals, dbic, frac, held,
+                                 all_lines[k], {params[i].name: params[i].why for i in sub}) for k in range(len(ctxs))]
         label = ", ".join(f"{k} = {v:.4g} [{intervals[k][0]:.4g}, {intervals[k][1]:.4g}]" for k, v in values.items())
-        ctx.say(f"{what}: identified {{{label}}}{' with ' + _short(eff_values) if eff_values else ''} (verified "
-                f"dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of the lines' mismatch in the fit window, "
-                f"{100 * held:.0f} % held out)")
-        return ev, ident
+        say(f"{what}: identified {{{label}}}{' with ' + _short(eff_values) if eff_values else ''} (verified "
+            f"dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of the lines' mismatch in the fit window, "
+            f"{100 * held:.0f} % held out)")
+        return evs, idents
+
+    @staticmethod
+    def _fit_runs(ctxs: list[Correlator], use: list[int], variants: list[dict]) -> dict[int, list[Evaluation]]:
+        """Fit-window runs of ``variants`` on the records ``use`` (one batch for all of them)."""
+        if len(ctxs) > 1:
+            from cosim.correlation.runner import run_batch
+
+            run_batch([(ctxs[i].runner, v, ctxs[i].fit_n / ctxs[i].fs) for i in use for v in variants])
+        return {i: ctxs[i].evaluate_many(variants) for i in use}
+
+    def _verified(self, ctxs, use, params, all_lines, W, Q0):
+        """Full-length runs of ``params``, each record aligned by the phases of the lines it predicts, not by
+        cross-correlation (a strong line the model still lacks would pull a cross-correlation off); the
+        delay-free weighted residuals after and before, stacked over the records ``use``."""
+        if len(ctxs) > 1:
+            from cosim.correlation.runner import run_batch
+
+            run_batch([(c.runner, params, len(c.t_full) / c.fs) for c in ctxs])
+        evs, after, before = [], [], []
+        for i, ctx in enumerate(ctxs):
+            ev = ctx.evaluate(params)
+            if i in W:
+                after_fit, tau_ev = self.delay_free(self.ratio(ctx, ev, all_lines[i]), all_lines[i], W[i])
+                old_delay, ctx.delay = ctx.delay, ctx.delay + tau_ev
+                ev = ctx.evaluate(params)  # the same run (cached), sampled at the delay the lines give
+                ctx.delay = old_delay
+                after.append(after_fit)
+                before.append(self.delay_free(Q0[i], all_lines[i], W[i])[0])
+            evs.append(ev)
+        if len(after) == 1:
+            return evs, after[0], before[0]
+        return evs, np.concatenate(after), np.concatenate(before)
+
+    def _mismatch(self, ctx: Correlator, before: Evaluation, after: Evaluation, lines: list[float], part: str
+                  ) -> np.ndarray:
+        """``[e0, e1]``: the lines' weighted mismatch (delay removed) before and after on ``part``."""
+        w = self.weights(ctx, lines, part)
+        e0 = float(np.sum(self.delay_free(self.ratio(ctx, before, lines, part), lines, w)[0] ** 2))
+        e1 = float(np.sum(self.delay_free(self.ratio(ctx, after, lines, part), lines, w)[0] ** 2))
+        return np.array([e0, e1])
 
     def _explained(self, ctx: Correlator, before: Evaluation, after: Evaluation, lines: list[float], part: str
                    ) -> float:
         """Share of the lines' weighted mismatch (delay removed) that the update removes on ``part``."""
-        w = self.weights(ctx, lines, part)
-        e0 = float(np.sum(self.delay_free(self.ratio(ctx, before, lines, part), lines, w)[0] ** 2))
-        e1 = float(np.sum(self.delay_free(self.ratio(ctx, after, lines, part), lines, w)[0] ** 2))
-        return 1.0 - e1 / e0 if e0 > 0 else 0.0
+        return _share(self._mismatch(ctx, before, after, lines, part))
+
+
+def _share(e: np.ndarray) -> float:
+    """``1 - e1 / e0`` of a mismatch pair (0 when there was none)."""
+    e0, e1 = float(e[0]), float(e[1])
+    return 1.0 - e1 / e0 if e0 > 0 else 0.0
+
+
+def _block_columns(cols: list[np.ndarray]) -> np.ndarray:
+    """Stacked rows of several records with one column each: block-diagonal (one delay per record)."""
+    out = np.zeros((sum(len(c) for c in cols), len(cols)))
+    r = 0
+    for j, c in enumerate(cols):
+        out[r:r + len(c), j] = c
+        r += len(c)
+    return out
+
+
+def _line_groups(counts: list[int]) -> np.ndarray:
+    """A line index per stacked row (each record's rows: its lines' log-amplitudes, then their phases)."""
+    out, base = [], 0
+    for n in counts:
+        out.append(np.tile(np.arange(base, base + n), 2))
+        base += n
+    return np.concatenate(out)
 
 
 def widen(fit, std: dict) -> None:
