@@ -24,9 +24,12 @@ delay, windows and model runner: what is per record) and makes every decision on
 - **criterion**: :func:`cosim.correlation.criteria.joint_delta_bic` over the records' objectives,
   each record's objective holding the effect's own lines at its operating point (a line it predicts
   where the record has none counts against it);
-- **falsification**: the loop's tests, on every record that shows the effect's signature (physical
-  bounds at each operating point, held-out part, phase lock, the effect's own check), and the
-  whole-record errors on every record: an effect must explain each record at its own operating point.
+- **falsification**: physical bounds at every operating point; on the records whose residual shows
+  the signature, the shares explained in the fit window and held out (their mean over those records:
+  a record whose transfer the shared hardware does not yet describe is explained less by the shared
+  size, and the joint refit after an acceptance corrects the hardware), each such record's residual
+  reduced in both parts, the phase lock and the effect's own check; on every record the whole-record
+  errors may not get worse.  An effect must explain each record at its own operating point.
 
 Left out of the campaign: the chord-step refinement of a line effect (:meth:`Effect.refine`) before
 its verification; the joint refit with the hardware that follows an acceptance refines it.
@@ -392,15 +395,26 @@ class Campaign:
                 reason = f"verified joint dBIC {dbic:+.1f} does not pay for its {fit.k} parameters"
         fracs = [0.0] * len(self.members)
         helds = [0.0] * len(self.members)
+        shown = [i for i, s in enumerate(cand.shown) if s]
+        if reason is None:
+            for i in shown:
+                fracs[i], helds[i] = falsify.held_out(self.members[i], cand.props[i], cur[i], evs[i], cand.lines[i])
+            # the shares on the records that show it, on the mean: a record whose transfer the shared hardware
+            # does not yet describe is explained less by the shared size (the joint refit that follows an
+            # acceptance corrects the hardware); but the effect must reduce every such record's residual
+            reason = falsify.held_out_reason(float(np.mean([fracs[i] for i in shown])),
+                                             float(np.mean([helds[i] for i in shown])), self.s.held_out_ratio)
+            worse = next((i for i in shown if fracs[i] <= 0 or helds[i] <= 0), None)
+            if reason is None and worse is not None:
+                reason = (f"{self.members[worse].rec.path.name}: it does not reduce this record's residual at its "
+                          f"lines ({100 * fracs[worse]:.0f} % in the fit window, {100 * helds[worse]:.0f} % held out)")
         for i, m in enumerate(self.members):
             if reason is not None:
                 break
             c, p, ev = cur[i], cand.props[i], evs[i]
             r = None
             if cand.shown[i]:
-                fracs[i], helds[i] = falsify.held_out(m, p, c, ev, cand.lines[i])
-                r = falsify.held_out_reason(fracs[i], helds[i], self.s.held_out_ratio)
-                if r is None and eff.locked:
+                if eff.locked:
                     r = falsify.phase_lock_reason(m, p, c, self.s.min_phase_coherence)
                 if r is None:
                     r = eff.check(m, p, cand.fits[i], c, ev)
@@ -418,7 +432,6 @@ class Campaign:
                 m.rejected.append({**entry, "signature_hz": [float(x) for x in p.signature] if p else []})
             self.say(f"round {rnd}: {eff.label()} {_short(fit.values)} (records alone: {per}) rejected: {reason}")
             return None
-        shown = [i for i, s in enumerate(cand.shown) if s]
         frac = float(np.mean([fracs[i] for i in shown]))
         held = float(np.mean([helds[i] for i in shown]))
         self.say(f"round {rnd}: {'corrected' if cand.props[shown[0]].update else 'added'} {eff.label()} "

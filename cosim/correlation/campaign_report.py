@@ -102,7 +102,7 @@ def campaign_markdown(rep: dict, path: Path) -> None:
                   + ", ".join(f"{k} = {v:.4g}{_u(e.get('parameter_units', {}).get(k))}{_iv(e['intervals'].get(k))}"
                               for k, v in e["parameters"].items())
                   + f" (dBIC {e['delta_bic']:+.1f} on the joint evidence; Birge ratio {e['birge_ratio']:.2f}). "
-                  f"Records alone: {own}." + _open_sign(e))
+                  f"Records alone: {own}." + _open_sign(e).replace("this record shows", "the records show"))
     if not rep["effects_added"]:
         md.append("- none: no candidate paid for its parameters on the joint evidence and passed every test on "
                   "every record.")

@@ -335,7 +335,8 @@ class HardwareIdentification:
         return evs[0], (idents[0] if idents else None)
 
     def stage_many(self, ctxs: list[Correlator], curs: list[Evaluation], accs: list[Accepted] | None,
-                   say=None) -> tuple[list[Evaluation], list[Identification] | None]:
+                   say=None, exclude: frozenset[str] = frozenset()) -> tuple[list[Evaluation],
+                                                                       list[Identification] | None]:
         """The stage on one record or on the records of a test campaign (:mod:`cosim.correlation.campaign`).
 
         The records share the parameters (``curs[i].params`` are one set) and the effect (``accs[i]``:
@@ -343,13 +344,16 @@ class HardwareIdentification:
         facility delay (a delay column per record).  Their weighted residuals are stacked into one fit;
         the verified criterion, the held-out share (pooled) and the whole-record errors of every record
         decide.  Returns each record's evaluation and identification, or ``curs`` and None.
+
+        On several records, a parameter that the chord steps drive onto its bound is not identified:
+        the stage is tried once more without it (``exclude``); one record keeps the single stage.
         """
         ctx0, cur0 = ctxs[0], curs[0]
         acc0 = accs[0] if accs else None
         say = say or ctx0.say
         many = len(ctxs) > 1
         what = "hardware identification" if acc0 is None else f"joint refit with {acc0.proposal.effect.label()}"
-        params = self.identified_parameters(ctx0)
+        params = [p for p in self.identified_parameters(ctx0) if p.name not in exclude]
         all_lines = []
         for i, (ctx, cur) in enumerate(zip(ctxs, curs, strict=True)):
             lines = self.evidence_lines(ctx, cur)
@@ -457,6 +461,11 @@ class HardwareIdentification:
         bounds = {params[i].name: (float(nom[i] * params[i].bounds[0]), float(nom[i] * params[i].bounds[1]))
                   for i in sub}
         reason = falsify.out_of_bounds(bounds, values)
+        if reason is not None and many and len(sub) > 1:
+            off = {params[i].name for i in sub if falsify.out_of_bounds({params[i].name: bounds[params[i].name]},
+                                                                         values) is not None}
+            say(f"{what}: {reason}; tried again without {sorted(off)}")
+            return self.stage_many(ctxs, curs, accs, say, exclude | off)
         eff_values, eff_std = {}, {}
         if eff is not None:
             cov_e = best.cov[len(sub):, len(sub):].copy()
