@@ -318,13 +318,14 @@ class HardwareIdentification:
         """The parameters of :attr:`parameters` whose unit is in the scenario and whose nominal is positive."""
         return [p for p in self.parameters if p.role in ctx.roles and ctx.nominal(p.role, p.name) > 0]
 
-    def sensitivity_variants(self, ctx: Correlator, params: dict) -> list[dict]:
+    def sensitivity_variants(self, ctx: Correlator, params: dict,
+                             which: list[HardwareParameter] | None = None) -> list[dict]:
         """Parameter sets of the stage's sensitivity runs around ``params``: one step in ln(value) each.
 
         Known before the baseline run (they depend on the parameters, not on the evidence), so the loop
         runs them beside it (:meth:`cosim.correlation.loop.Correlator.run`)."""
         out = []
-        for p in self.identified_parameters(ctx):
+        for p in self.identified_parameters(ctx) if which is None else which:
             key = f"{ctx.roles[p.role]}.{p.name}"
             out.append({**params, key: ctx.value(p.role, p.name, params) * math.exp(p.step)})
         return out
@@ -382,7 +383,7 @@ class HardwareIdentification:
         cur_v = np.array([ctx0.value(p.role, p.name, cur0.params) for p in params])
         nom = np.array([ctx0.nominal(p.role, p.name) for p in params])
         steps = np.array([p.step for p in params])
-        variants = self.sensitivity_variants(ctx0, cur0.params)
+        variants = self.sensitivity_variants(ctx0, cur0.params, params)
         theta, csteps, eff = np.zeros(0), [], None
         if acc0 is not None:
             eff, prop = acc0.proposal.effect, acc0.proposal
