@@ -131,7 +131,7 @@ def _linear_transfer(rng, n_lines=8, noise=1.0):
     w = np.full(n_lines, 30.0)  # lines at 3 % model-form floor
     jac = np.column_stack([np.concatenate([w * rng.normal(0, 1.5, n_lines), w * rng.normal(0, 1.0, n_lines)])
                            for _ in range(3)])
-    from cosim.correlation.identify import delay_column
+    from cosim.correlation.subset_fit import delay_column
 
     return freqs, jac, delay_column(freqs, w), noise
 
@@ -139,7 +139,7 @@ def _linear_transfer(rng, n_lines=8, noise=1.0):
 def test_identification_recovers_the_parameters_that_pay_and_leaves_the_others():
     """Two parameters truly off (ln 0.15 and -0.12), one not: the subset chosen by BIC is the two,
     each within 3 of its standard errors of the truth, over 50 draws in at least 45."""
-    from cosim.correlation.identify import best_subset
+    from cosim.correlation.subset_fit import best_subset
 
     rng = np.random.default_rng(7)
     good = 0
@@ -158,7 +158,7 @@ def test_identification_recovers_the_parameters_that_pay_and_leaves_the_others()
 def test_identification_of_a_nominal_record_changes_nothing():
     """Nothing off nominal: no subset pays the BIC threshold (6, with the look-elsewhere term of the subset
     search) in at least 95 of 100 draws."""
-    from cosim.correlation.identify import best_subset, subset_search
+    from cosim.correlation.subset_fit import best_subset, subset_search
 
     rng = np.random.default_rng(8)
     false = 0
@@ -174,7 +174,7 @@ def test_identification_of_a_nominal_record_changes_nothing():
 def test_identification_is_robust_to_a_line_an_effect_moves():
     """One line's amplitude moved by an undeclared effect (+60 %, 20 expected errors): the robust fit's
     parameters stay within 3 standard errors of the truth."""
-    from cosim.correlation.identify import fit_subset
+    from cosim.correlation.subset_fit import fit_subset
 
     rng = np.random.default_rng(9)
     freqs, jac, dcol, noise = _linear_transfer(rng, n_lines=10)
@@ -189,7 +189,7 @@ def test_identification_is_robust_to_a_line_an_effect_moves():
 def test_line_delay_is_found_past_a_phase_wrap():
     """A 1.86 ms delay wraps the 400 and 450 Hz lines past pi: the grid search finds it within one
     grid step (10 us), with 0.1 rad of phase noise on each line."""
-    from cosim.correlation.identify import best_delay
+    from cosim.correlation.subset_fit import best_delay
 
     rng = np.random.default_rng(10)
     lines = np.array([50.0, 100.0, 150.0, 200.0, 400.0, 450.0])
@@ -204,7 +204,7 @@ def test_identification_intervals_cover_with_model_form_error():
     covers the true parameters in at least 90 % of 200 draws (binomial 3 sigma below 95 %)."""
     from scipy import stats as st
 
-    from cosim.correlation.identify import fit_subset, jackknife_var
+    from cosim.correlation.subset_fit import fit_subset, jackknife_var
 
     rng = np.random.default_rng(11)
     hits = total = 0
@@ -225,7 +225,7 @@ def test_marginal_cov_is_the_posterior_of_a_linear_gaussian_model():
     """Monte Carlo of the posterior mean of ``(x, e)`` with the prior x ~ N(0, prior^2): its error covariance
     in ``e`` is :func:`marginal_cov` (10 % on 3000 draws), and a hardware column collinear with the effect's
     (a line on the resonance) widens the effect's variance by the prior, one orthogonal to it does not."""
-    from cosim.correlation.identify import marginal_cov
+    from cosim.correlation.subset_fit import marginal_cov
 
     rng = np.random.default_rng(7)
     m = 24

@@ -6,11 +6,13 @@ One module per concern (docs/correlation.md, docs/architecture.md):
 - :mod:`.runner` -- model runs at that point (cached; local processes or a dask scheduler);
 - :mod:`.spectral`, :mod:`.residual` -- exact-frequency lines, detection, windows, evaluations;
 - :mod:`.identify` -- the hardware's nominal parameters that shape the transfer, fitted first;
+- :mod:`.subset_fit` -- its bounded robust least squares (subsets, jackknife, marginal covariance);
 - :mod:`.effects`, :mod:`.broadband` -- the catalogue of candidate effects, one class each;
 - :mod:`.fit`, :mod:`.criteria` -- least squares with intervals, information criteria;
 - :mod:`.falsify` -- the tests a candidate must pass before it is kept;
-- :mod:`.loop` -- the loop (:class:`Correlator`);
-- :mod:`.report`, :mod:`.outputs` -- the report, markdown, correlated scenario and figures.
+- :mod:`.loop` -- the loop (:class:`Correlator`); :mod:`.campaign` -- several records of one hardware jointly;
+- :mod:`.report`, :mod:`.outputs`, :mod:`.campaign_report` -- the report, markdown, correlated scenario and
+  figures (of one record, of a campaign).
 """
 
 from __future__ import annotations
