@@ -16,7 +16,10 @@ delay, windows and model runner: what is per record) and makes every decision on
   band holds its signature, at that record's orders (:meth:`cosim.correlation.effects.Effect.at`),
   and its values chosen in another record (a bearing order) are taken as they are;
 - **joint fit**: each record's fit gives the effect's linear coordinates ``theta_j`` with a
-  covariance ``C_j`` (statistical plus the record's transfer-path error ``eps_j^2 theta theta^T``);
+  covariance ``C_j``: the hardware's parameters left open (marginalised over their prior on the
+  identification's evidence, :meth:`HardwareIdentification.effect_cov`: a line on the output-body
+  resonance is only as certain as the stiffness and damping that place it), plus the record's
+  transfer-path error ``eps_j^2 theta theta^T``;
   the shared coordinates are ``(sum C_j^-1)^-1 sum C_j^-1 theta_j``, and their statistical
   covariance is scaled by the Birge ratio ``chi^2 / dof`` where that exceeds 1 (records that disagree
   widen the interval instead of being averaged away).  Floor effects combine their values the same
@@ -294,7 +297,11 @@ class Campaign:
             r_cur.append(m.objective(c, ls))
             f = None
             if p is not None:
-                f = eff.fit(m, p, c, m.evaluate_many(p.data.pop("_variants")), ls)
+                evs = m.evaluate_many(p.data.pop("_variants"))
+                f = eff.fit(m, p, c, evs, ls)
+                if f is not None and isinstance(eff, LineEffect) and "cov" in f.data and self.s.identify:
+                    # a line on the resonance is only as certain as the hardware that shapes it
+                    f.data["cov_hw"] = HardwareIdentification().effect_cov(m, c, eff, p, evs)
             fits.append(f)
             if f is not None:
                 used.append(i)
@@ -312,12 +319,17 @@ class Campaign:
         from its own Jacobian on its line set."""
         thetas = [fits[i].data["theta"] for i in used]
         stat = [fits[i].data["cov"] for i in used]
-        theta, cov_stat, _ = combine(thetas, stat)
+        # each record's uncertainty of the effect: the hardware left open (marginalised) where its evidence
+        # allows, else the fit's statistical covariance
+        own = [fits[i].data["cov_hw"] if fits[i].data.get("cov_hw") is not None else fits[i].data["cov"]
+               for i in used]
+        theta, cov_stat, _ = combine(thetas, own)
         for _ in range(PPP_ITERATIONS):
             # the transfer-path part is relative: evaluated at the joint value, not at each record's (a relative
             # error scaled by the data biases the mean below every estimate: Peelle's pertinent puzzle)
             theta, _, ratio = combine(thetas, [c + self.members[i].transfer_eps ** 2 * np.outer(theta, theta)
-                                               for i, c in zip(used, stat, strict=True)])
+                                               for i, c in zip(used, own, strict=True)])
+        _, cov_stat, _ = combine(thetas, stat)
         cov_stat = cov_stat * max(ratio, 1.0)
         m0 = self.members[used[0]]
         fixed = props[used[0]].fixed

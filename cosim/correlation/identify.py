@@ -167,6 +167,39 @@ class HardwareIdentification:
             return cur, None
         return self._stage(ctx, cur, acc)
 
+    def effect_cov(self, ctx: Correlator, cur: Evaluation, effect, prop, effect_evs: list[Evaluation]
+                   ) -> np.ndarray | None:
+        """Covariance of a line effect's coordinates on one record with the hardware left open.
+
+        The effect is fitted at the current hardware; the hardware's parameters move the transfer to its
+        lines (a line on the output-body resonance moves with the stiffness and the damping).  On the
+        identification's evidence (the lines the model predicts, and the effect's own lines) the effect's
+        coordinates are marginalised over the hardware's prior (:func:`marginal_cov`: identified interval,
+        else uniform over the physical range).  ``effect_evs``: the effect's sensitivity runs
+        (:meth:`Effect.variants`).  None when the record has fewer than :data:`MIN_LINES` lines.
+        """
+        params = self.identified_parameters(ctx)
+        lines = self.evidence_lines(ctx, cur)
+        sig = [f for f in prop.signature if ctx.s.f_min <= f <= ctx.f_hi]
+        for f, a in zip(sig, np.abs(ctx.record_lines(sig)) if sig else [], strict=True):
+            if a > 10 * float(ctx.line_floor([f])[0]) and all(abs(f - g) > ctx.tol_hz for g in lines):
+                lines.append(f)
+        lines.sort()
+        if len(lines) < MIN_LINES or not params:
+            return None
+        w = self.weights(ctx, lines)
+        q0 = self.ratio(ctx, cur, lines)
+        r0 = self.residual(q0, lines, w, best_delay(q0, lines, w))
+        _, csteps = effect.coordinates(ctx, {**cur.params, **prop.fixed})
+        evs = ctx.evaluate_many(self.sensitivity_variants(ctx, cur.params, params))
+        jac = np.column_stack([self.residual(self.ratio(ctx, e, lines) / q0, lines, w) / p.step
+                               for e, p in zip(evs, params, strict=True)])
+        extra = np.column_stack([self.residual(self.ratio(ctx, e, lines) / q0, lines, w) / st
+                                 for e, st in zip(effect_evs, csteps, strict=True)])
+        known = {n: iv for ident in ctx.identified for n, iv in ident.intervals.items()}
+        prior = np.array([prior_sigma(p, known.get(p.name)) for p in params])
+        return marginal_cov(jac, extra, delay_column(np.asarray(lines), w), r0, prior)
+
     def identified_parameters(self, ctx: Correlator) -> list[HardwareParameter]:
         """The parameters of :attr:`parameters` whose unit is in the scenario and whose nominal is positive."""
         return [p for p in self.parameters if p.role in ctx.roles and ctx.nominal(p.role, p.name) > 0]
