@@ -94,7 +94,7 @@ def campaign_markdown(rep: dict, path: Path) -> None:
                   f"{j['log_spectral_distance_db_after']:.2f} (better on "
                   f"{j['log_spectral_distance_db_improved_on']}) | "
                   f"{j['nrmse_before']:.3f} -> {j['nrmse_after']:.3f} (better on {j['nrmse_improved_on']}) |")
-    md += ["", "## Effects added, shared (value [95 % interval]; each record's own estimate)", ""]
+    md += ["", "## Effects added, shared (value [95 % interval]; each record's own fit at the round's hardware)", ""]
     for e in rep["effects_added"]:
         own = "; ".join(f"{r}: " + ", ".join(f"{k} = {v:.4g}" for k, v in vals.items())
                         for r, vals in e["per_record"].items())
@@ -102,16 +102,16 @@ def campaign_markdown(rep: dict, path: Path) -> None:
                   + ", ".join(f"{k} = {v:.4g}{_u(e.get('parameter_units', {}).get(k))}{_iv(e['intervals'].get(k))}"
                               for k, v in e["parameters"].items())
                   + f" (dBIC {e['delta_bic']:+.1f} on the joint evidence; Birge ratio {e['birge_ratio']:.2f}). "
-                  f"Records alone: {own}." + _open_sign(e).replace("this record shows", "the records show"))
+                  f"Each record's own fit: {own}." + _open_sign(e).replace("this record shows", "the records show"))
     if not rep["effects_added"]:
         md.append("- none: no candidate paid for its parameters on the joint evidence and passed every test on "
                   "every record.")
-    md += ["", "## Parameters corrected, shared (value [95 % interval]; each record's own estimate)", ""]
+    md += ["", "## Parameters corrected, shared (value [95 % interval])", ""]
     for u in rep["parameter_updates"]:
         own = ", ".join(f"{r}: {v:.4g}" for r, v in u.get("per_record", {}).items() if v is not None)
         md.append(f"- `{u['unit']}.{u['parameter']}`: {u['before']:.4g} -> {u['after']:.4g}"
                   f"{_u(u.get('parameter_unit'))}{_iv(u['interval'])} ({u['reason']})"
-                  + (f"; records alone: {own}" if own else ""))
+                  + (f"; each record's own fit: {own}" if own else ""))
     if not rep["parameter_updates"]:
         md.append("- none")
     md += ["", "## Lines the correlated model misses, across the records", "",
