@@ -9,9 +9,9 @@ points of the breadboard that differ in step rate (some in current or micro-step
 records as the correlation benchmark's (benchmarks/correlation_benchmark.py, whose generators this
 script imports).  Each record has its own sensor noise and drive time.
 
-Joint multi-record correlation is not built: with two records, "fit on every record but one" is
-fitting on the other record, so for each campaign and each direction (fit on A, hold out B; fit on
-B, hold out A) the script
+With two records, "fit on every record but one" is fitting on the other record (the joint
+correlation of both is ``benchmarks/campaign_joint.py``), so for each campaign and each direction
+(fit on A, hold out B; fit on B, hold out A) the script
 
 1. correlates the fit record as ``cosim correlate`` does (``cosim.correlation.correlate``);
 2. validates the correlated scenario on both records together as ``cosim validate`` does
