@@ -88,7 +88,7 @@ def test_a_record_given_twice_is_refused(tmp_path):
         Campaign([a, a])
 
 
-def test_records_of_two_configurations_are_refused_before_any_run(tmp_path, monkeypatch):
+def test_records_of_two_configurations_are_refused_before_any_run(tmp_path, monkeypatch, all_fmus):
     import cosim.correlation.loop as loop
 
     a = _copy(tmp_path, "a")
@@ -96,5 +96,5 @@ def test_records_of_two_configurations_are_refused_before_any_run(tmp_path, monk
     # a second built-in configuration with a model of its own (the project ships one: the breadboard)
     monkeypatch.setitem(loop.CONFIGURATIONS, "flight", "septa24_flight_microstep.toml")
     with pytest.raises(InputError, match="one hardware and one model scenario") as e:
-        Campaign([a, b])
+        Campaign([a, b], fmu_dir=all_fmus)
     assert "b.csv" in str(e.value)
