@@ -127,6 +127,22 @@ def plan(seed: int = 2026) -> list[dict]:
     return out
 
 
+def select(camps: list[dict], names: tuple[str, ...] | None, only: list[str] | None) -> list[dict]:
+    """The campaigns named in ``names`` (None: all), then those of ``only`` (names or indices; None: all)."""
+    if names is not None:
+        camps = [c for c in camps if c["name"] in names]
+    if only:
+        camps = [c for c in camps if c["name"] in only or str(c["index"]) in only]
+    return camps
+
+
+def out_folder(path: str | None, prefix: str) -> Path:
+    """The results folder (made if need be); a new temporary one without ``path``."""
+    out = Path(path) if path else Path(tempfile.mkdtemp(prefix=prefix))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
 def op_label(case: dict) -> str:
     mode = {"microstep": "", "fullstep_current": "full-step current ", "fullstep_voltage": "full-step voltage "}
     mu = f"{case['microsteps']} us " if case["mode"] == "microstep" else ""
@@ -209,13 +225,15 @@ def direction_row(camp: dict, fit_case: dict, held_case: dict, rep: dict, val: d
     return row
 
 
-def added_label(row: dict) -> str:
+def added_label(row: dict, coverage: bool = False) -> str:
     """What the fit added, with fitted / true of each injected effect's main amplitude and of each
-    corrected hardware parameter (a negative ratio: the wrong sign)."""
+    corrected hardware parameter (a negative ratio: the wrong sign); ``coverage``: say when an effect's
+    interval misses the truth."""
     parts = []
     for eff, r in row["effects"].items():
         name = ABBREV.get(eff, eff)
-        parts.append(f"{name} {r['fitted'] / r['true']:.2f}x" if r["found"] and r["true"] else f"{name} missed")
+        miss = " (not covered)" if coverage and r["found"] and not r.get("covered") else ""
+        parts.append(f"{name} {r['fitted'] / r['true']:.2f}x{miss}" if r["found"] and r["true"] else f"{name} missed")
     parts += [f"{ABBREV.get(n, n)} (false)" for n in row["false"]]
     parts += [f"{ABBREV.get(c['parameter'], c['parameter'])} {c['after'] / c['true']:.2f}x "
               f"({c['before'] / c['true']:.2f}x)" for c in row["update_checks"]]
@@ -326,13 +344,8 @@ def main(argv: list[str] | None = None) -> int:
         own_fit_ratios(rows)
         print(table(rows))
         return 0
-    camps = plan()
-    if args.quick:
-        camps = [c for c in camps if c["name"] in QUICK]
-    if args.only:
-        camps = [c for c in camps if c["name"] in args.only or str(c["index"]) in args.only]
-    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="campaign_bench_"))
-    out.mkdir(parents=True, exist_ok=True)
+    camps = select(plan(), QUICK if args.quick else None, args.only)
+    out = out_folder(args.out, "campaign_bench_")
     rows: list[dict] = []
     t0 = time.perf_counter()
     for camp in camps:

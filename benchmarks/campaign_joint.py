@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -69,20 +68,6 @@ def alone_of(rows_alone: list[dict], camp_name: str) -> list[str]:
     return [f"{r['fit']}: {cb.added_label(r)}" for r in rows_alone if r["campaign"] == camp_name]
 
 
-def joint_label(row: dict) -> str:
-    parts = []
-    for eff, r in row["effects"].items():
-        name = cb.ABBREV.get(eff, eff)
-        if r["found"] and r["true"]:
-            parts.append(f"{name} {r['fitted'] / r['true']:.2f}x{'' if r['covered'] else ' (not covered)'}")
-        else:
-            parts.append(f"{name} missed")
-    parts += [f"{cb.ABBREV.get(n, n)} (false)" for n in row["false"]]
-    parts += [f"{cb.ABBREV.get(c['parameter'], c['parameter'])} {c['after'] / c['true']:.2f}x "
-              f"({c['before'] / c['true']:.2f}x)" for c in row["update_checks"]]
-    return "; ".join(parts) or "nothing"
-
-
 def summary(rows: list[dict]) -> dict:
     eff = [r for row in rows for r in row["effects"].values()]
     tones = [row["tone"] for row in rows if "tone" in row]
@@ -103,7 +88,7 @@ def table(rows: list[dict], rows_alone: list[dict] | None = None) -> str:
         tone = r.get("tone")
         tl = f"{'yes' if tone['fitted'] else 'no'} / {tone['campaign_class']}" if tone else ""
         alone = "; ".join(alone_of(rows_alone, r["campaign"])) if rows_alone else ""
-        lines.append(f"| {r['campaign']} | {' + '.join(r['records'])} | {joint_label(r)} | "
+        lines.append(f"| {r['campaign']} | {' + '.join(r['records'])} | {cb.added_label(r, coverage=True)} | "
                      + ", ".join(cb._pair(p, ".2f") for p in r["lsd_db"]) + " | "
                      + ", ".join(cb._pair(p, ".3f") for p in r["nrmse"]) + f" | {tl} | {alone} |")
     s = summary(rows)
@@ -128,18 +113,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.table:
         print(table(json.loads(Path(args.table).read_text())["rows"], rows_alone))
         return 0
-    camps = cb.plan()
-    if args.only:
-        camps = [c for c in camps if c["name"] in args.only or str(c["index"]) in args.only]
-    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="campaign_joint_"))
-    out.mkdir(parents=True, exist_ok=True)
+    camps = cb.select(cb.plan(), None, args.only)
+    out = cb.out_folder(args.out, "campaign_joint_")
     rows: list[dict] = []
     t0 = time.perf_counter()
     for camp in camps:
         r = run_campaign(camp, out, args.workers)
         rows.append(r)
-        print(f"{camp['name']:20s} {' + '.join(r['records'])}: {joint_label(r)} ({r['seconds']:.0f} s, "
-              f"{r['model_runs']} runs)", flush=True)
+        print(f"{camp['name']:20s} {' + '.join(r['records'])}: {cb.added_label(r, coverage=True)} "
+              f"({r['seconds']:.0f} s, {r['model_runs']} runs)", flush=True)
         (out / "campaign_joint.json").write_text(json.dumps(
             {"commit": cb._commit(), "workers": args.workers, "seconds": time.perf_counter() - t0, "campaigns": camps,
              "rows": rows, "summary": summary(rows)}, indent=1, default=float))

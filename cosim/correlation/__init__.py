@@ -64,11 +64,8 @@ def correlate(record_path: str | Path | list[str | Path], out_dir: str | Path, s
         finally:
             cor.runner.close()
         out = staged.path
-        step = float(cor.runner.base.get("experiment.step", cor.scenario.experiment.step))
-        stop = on_step_grid(0.0, cor.op.drive_time + cor.op.duration, step)
-        params = {**cor.runner.base, **cor.final.params, "experiment.stop": stop}
-        write_scenario(copy.deepcopy(cor.scenario), params, out / "correlated_scenario.toml",
-                       f"{cor.scenario_path.stem} correlated with {rec.path.name}")
+        write_correlated_scenario(cor, out / "correlated_scenario.toml",
+                                  f"{cor.scenario_path.stem} correlated with {rec.path.name}")
         (out / "correlation_report.json").write_text(json_out.dumps(rep, indent=2, default=float))
         write_markdown(rep, out / "correlation_report.md")
         if figures:
@@ -100,12 +97,9 @@ def correlate_campaign(record_paths: list[str | Path], out_dir: str | Path, scen
             camp.close()
         out = staged.path
         first = camp.members[0]
-        step = float(first.runner.base.get("experiment.step", first.scenario.experiment.step))
-        stop = on_step_grid(0.0, first.op.drive_time + first.op.duration, step)
-        params = {**first.runner.base, **first.final.params, "experiment.stop": stop}
-        write_scenario(copy.deepcopy(first.scenario), params, out / "correlated_scenario.toml",
-                       f"{first.scenario_path.stem} correlated jointly with {rep['record']} (at the operating point "
-                       f"of {first.rec.path.name})")
+        write_correlated_scenario(first, out / "correlated_scenario.toml",
+                                  f"{first.scenario_path.stem} correlated jointly with {rep['record']} (at the "
+                                  f"operating point of {first.rec.path.name})")
         (out / "correlation_report.json").write_text(json_out.dumps(rep, indent=2, default=float))
         campaign_markdown(rep, out / "correlation_report.md")
         for m, own in zip(camp.members, rep["per_record"], strict=True):
@@ -116,6 +110,15 @@ def correlate_campaign(record_paths: list[str | Path], out_dir: str | Path, scen
                 plot_correlation(m, own, sub)
         staged.commit(True)
     return rep
+
+
+def write_correlated_scenario(cor: Correlator, path: Path, title: str) -> Path:
+    """The scenario of ``cor``'s final model at its record's operating point, runnable by ``cosim run`` for the
+    record's drive time and length (the stop on the step grid)."""
+    step = float(cor.runner.base.get("experiment.step", cor.scenario.experiment.step))
+    stop = on_step_grid(0.0, cor.op.drive_time + cor.op.duration, step)
+    params = {**cor.runner.base, **cor.final.params, "experiment.stop": stop}
+    return write_scenario(copy.deepcopy(cor.scenario), params, path, title)
 
 
 def evaluate_scenario(record_path: str | Path, scenario: str | Path, fmu_dir: str | Path | None = None,

@@ -52,12 +52,12 @@ import cosim.correlation.falsify as falsify
 from cosim.analysis.records import Record
 from cosim.correlation.effects import Effect, Fit, LineEffect, Proposal
 from cosim.correlation.identify import HardwareIdentification, Identification
-from cosim.correlation.loop import Accepted, Correlator, Progress, Settings
+from cosim.correlation.loop import Accepted, Correlator, Progress, Settings, _short, best_kept
 from cosim.correlation.residual import Evaluation
 from cosim.correlation.runner import run_batch
+from cosim.correlation.spectral import merge_lines
 from cosim.errors import InputError
 
-BIRGE_MIN_DOF = 1
 PPP_ITERATIONS = 5  # fixed-point steps of a mean whose covariance is relative to it (converges in 2-3)
 
 
@@ -97,7 +97,7 @@ def combine(estimates: list[np.ndarray], covs: list[np.ndarray]) -> tuple[np.nda
     mean = np.linalg.pinv(w) @ sum(i @ np.asarray(e, dtype=float) for i, e in zip(infos, estimates, strict=True))
     chi2 = sum(float((e - mean) @ i @ (e - mean)) for i, e in zip(infos, estimates, strict=True))
     dof = q * (len(estimates) - 1)
-    return mean, np.linalg.pinv(w), (chi2 / dof if dof >= BIRGE_MIN_DOF else 1.0)
+    return mean, np.linalg.pinv(w), (chi2 / dof if dof > 0 else 1.0)
 
 
 class Campaign:
@@ -129,7 +129,6 @@ class Campaign:
         self.accepted: list[Accepted] = []
         self.identified: list[Identification] = []
         self.rejected: list[dict] = []
-        self.notes: list[str] = []
         self.log: list[str] = []
         self.echo = None      # callable(str): progress lines (the command line prints them)
         self.progress = None  # callable(Progress): one call per phase and round
@@ -156,22 +155,16 @@ class Campaign:
 
     def phase_done(self, phase: str, detail: str = "") -> None:
         if self.progress is not None:
-            kept = [(i.delta_bic, "hardware identification") for i in self.identified]
-            kept += [(a.delta_bic, a.proposal.effect.label()) for a in self.accepted]
-            best, label = min(kept, key=lambda k: k[0]) if kept else (None, None)
+            best, label = best_kept(self.identified, self.accepted)
             self.progress(Progress(phase, self.runs, time.perf_counter() - self._t0, best, label, detail))
 
     def close(self) -> None:
         for m in self.members:
             m.runner.close()
 
-    @staticmethod
-    def full_s(m: Correlator) -> float:
-        return len(m.t_full) / m.fs
-
     def evaluate_all(self, params: dict, align: bool = False) -> list[Evaluation]:
         """Full-length runs of ``params`` on every record, in one batch."""
-        run_batch([(m.runner, params, self.full_s(m)) for m in self.members])
+        run_batch([(m.runner, params, m.full_s) for m in self.members])
         return [m.evaluate(params, align=align) for m in self.members]
 
     # --- the loop -------------------------------------------------------------------------------
@@ -179,9 +172,9 @@ class Campaign:
         """Run the joint loop; returns each record's final full-length evaluation."""
         s, hw = self.s, HardwareIdentification()
         parallel = s.prefetch and (s.workers > 1 or s.scheduler is not None)
-        beside = [(m.runner, v, m.fit_n / m.fs) for m in self.members for v in hw.sensitivity_variants(m, {})] \
+        beside = [(m.runner, v, m.fit_s) for m in self.members for v in hw.sensitivity_variants(m, {})] \
             if s.identify and parallel else []
-        run_batch([(m.runner, {}, self.full_s(m)) for m in self.members] + beside)
+        run_batch([(m.runner, {}, m.full_s) for m in self.members] + beside)
         cur = []
         for m in self.members:
             ev = m.evaluate({}, align=True)
@@ -276,7 +269,7 @@ class Campaign:
             for m, c, p in zip(self.members, cur, props, strict=True):
                 if p is not None:
                     p.data["_variants"] = eff.variants(m, p, c)
-                    requests += [(m.runner, v, m.fit_n / m.fs) for v in p.data["_variants"]]
+                    requests += [(m.runner, v, m.fit_s) for v in p.data["_variants"]]
         run_batch(requests)  # every record's sensitivity runs of every candidate in one batch
         options = []
         for eff, props, shown, searched in pending:
@@ -292,7 +285,8 @@ class Campaign:
     def _fit(self, eff, props, shown, cur, lines, k_total, searched) -> Candidate | None:
         fits, line_sets, r_cur, used = [], [], [], []
         for i, (m, c, p) in enumerate(zip(self.members, cur, props, strict=True)):
-            ls = _merge(lines[i] + ([f for f in p.signature if m.s.f_min <= f <= m.f_hi] if p else []), m.tol_hz)
+            ls = merge_lines(lines[i] + ([f for f in p.signature if m.s.f_min <= f <= m.f_hi] if p else []),
+                             m.tol_hz)
             line_sets.append(ls)
             r_cur.append(m.objective(c, ls))
             f = None
@@ -463,13 +457,3 @@ def _same_fixed(a: dict, b: dict) -> bool:
                                         for k in a)
 
 
-def _merge(freqs: list[float], tol: float) -> list[float]:
-    out: list[float] = []
-    for fr in sorted(freqs):
-        if not out or fr - out[-1] > tol:
-            out.append(fr)
-    return out
-
-
-def _short(values: dict) -> str:
-    return "{" + ", ".join(f"{k} = {v:.4g}" for k, v in values.items()) + "}"

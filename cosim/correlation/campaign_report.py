@@ -60,7 +60,7 @@ def build_campaign(camp: Campaign) -> dict:
         "missed_lines": missed,
         "fixed_tones": [x for x in missed if x["kind"] == "fixed"],
         "rejected": camp.rejected,
-        "notes": camp.notes,
+        "notes": list(dict.fromkeys(f"{m.rec.path.name}: {n}" for m in camp.members for n in m.notes)),
         "log": camp.log,
         "model_runs": camp.runs,
         "simulated_s": sum(m.runner.simulated_s for m in camp.members),

@@ -34,6 +34,7 @@ from scipy import optimize, stats
 
 import cosim.correlation.criteria as criteria
 import cosim.correlation.falsify as falsify
+from cosim.correlation.runner import run_batch
 from cosim.correlation.subset_fit import (
     ROBUST_SCALE,
     best_delay,
@@ -414,20 +415,14 @@ class HardwareIdentification:
     @staticmethod
     def _fit_runs(ctxs: list[Correlator], use: list[int], variants: list[dict]) -> dict[int, list[Evaluation]]:
         """Fit-window runs of ``variants`` on the records ``use`` (one batch for all of them)."""
-        if len(ctxs) > 1:
-            from cosim.correlation.runner import run_batch
-
-            run_batch([(ctxs[i].runner, v, ctxs[i].fit_n / ctxs[i].fs) for i in use for v in variants])
+        run_batch([(ctxs[i].runner, v, ctxs[i].fit_s) for i in use for v in variants])
         return {i: ctxs[i].evaluate_many(variants) for i in use}
 
     def _verified(self, ctxs, use, params, all_lines, W, Q0):
         """Full-length runs of ``params``, each record aligned by the phases of the lines it predicts, not by
         cross-correlation (a strong line the model still lacks would pull a cross-correlation off); the
         delay-free weighted residuals after and before, stacked over the records ``use``."""
-        if len(ctxs) > 1:
-            from cosim.correlation.runner import run_batch
-
-            run_batch([(c.runner, params, len(c.t_full) / c.fs) for c in ctxs])
+        run_batch([(c.runner, params, c.full_s) for c in ctxs])
         evs, after, before = [], [], []
         for i, ctx in enumerate(ctxs):
             ev = ctx.evaluate(params)

@@ -43,7 +43,7 @@ from cosim.correlation.identify import HardwareIdentification, Identification
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
 from cosim.correlation.residual import Evaluation, Window
 from cosim.correlation.runner import ModelRunner
-from cosim.correlation.spectral import align_delay, detection_threshold, floor_psd, resonance_frequency
+from cosim.correlation.spectral import align_delay, detection_threshold, floor_psd, merge_lines, resonance_frequency
 from cosim.errors import InputError
 from cosim.model.scenario import load_scenario, use_fmu_dir
 
@@ -275,9 +275,7 @@ class Correlator:
 
     def best_change(self) -> tuple[float | None, str | None]:
         """The most negative verified dBIC of what was kept so far and what it was."""
-        kept = [(i.delta_bic, "hardware identification") for i in self.identified]
-        kept += [(a.delta_bic, a.proposal.effect.label()) for a in self.accepted]
-        return min(kept, key=lambda k: k[0]) if kept else (None, None)
+        return best_kept(self.identified, self.accepted)
 
     def phase_done(self, phase: str, detail: str = "") -> None:
         """Tell :attr:`progress` that ``phase`` is done (run count, elapsed time, best dBIC so far)."""
@@ -301,14 +299,23 @@ class Correlator:
             self.say(text)
 
     # --- model runs -----------------------------------------------------------------------------
+    @property
+    def full_s(self) -> float:
+        """s: the whole record (a full-length run's length of record)."""
+        return len(self.t_full) / self.fs
+
+    @property
+    def fit_s(self) -> float:
+        """s: the fit window (a fit-window run's length of record)."""
+        return self.fit_n / self.fs
+
     def evaluate(self, params: dict, align: bool = False, beside: list[dict] = ()) -> Evaluation:
         """A full-length run of ``params`` (the whole record) at the loop's alignment delay, or
         aligned anew (``align``: the evaluation keeps its own delay; the loop's is not changed).
 
         ``beside``: fit-window runs of these parameter sets made in the same batch (cached for a later
         :meth:`evaluate_many`)."""
-        fit_s = self.fit_n / self.fs
-        res = self.runner.run_many([params], len(self.t_full) / self.fs, [(v, fit_s) for v in beside])[0]
+        res = self.runner.run_many([params], self.full_s, [(v, self.fit_s) for v in beside])[0]
         delay = self.delay
         if align:
             m0 = self.runner.sample(res, self.t_full, 0.0)[self.primary]
@@ -318,7 +325,7 @@ class Correlator:
     def evaluate_many(self, variants: list[dict]) -> list[Evaluation]:
         """Fit-window runs of every variant (one batch of parallel runs)."""
         t = self.t_full[: self.fit_n]
-        results = self.runner.run_many(variants, self.fit_n / self.fs)
+        results = self.runner.run_many(variants, self.fit_s)
         return [Evaluation(v, self.runner.sample(r, t, self.delay), self.delay) for v, r in
                 zip(variants, results, strict=True)]
 
@@ -359,11 +366,7 @@ class Correlator:
             if i < len(w.a) and w.a[i] >= self.s_threshold * w.fl[i]:
                 freqs.append(n * self.drive.f_e)
         freqs += [fr for fr in extra if self.s.f_min <= fr <= self.f_hi]
-        out: list[float] = []
-        for fr in sorted(freqs):
-            if not out or fr - out[-1] > self.tol_hz:
-                out.append(fr)
-        return out
+        return merge_lines(freqs, self.tol_hz)
 
     def line_residuals(self, ev: Evaluation, lines, model_lines=None, part: str = "fit") -> np.ndarray:
         """dB residuals of model vs record at the line set, regularised by the floor."""
@@ -555,6 +558,13 @@ class Correlator:
                         f"(verified dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of its residual in the fit window, "
                         f"{100 * held:.0f} % held out)")
         return Accepted(prop, fit, dbic, frac, held), ev
+
+
+def best_kept(identified: list[Identification], accepted: list[Accepted]) -> tuple[float | None, str | None]:
+    """The most negative verified dBIC among kept hardware identifications and effects, and what it was."""
+    kept = [(i.delta_bic, "hardware identification") for i in identified]
+    kept += [(a.delta_bic, a.proposal.effect.label()) for a in accepted]
+    return min(kept, key=lambda k: k[0]) if kept else (None, None)
 
 
 def _short(values: dict) -> str:

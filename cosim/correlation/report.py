@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cosim.analysis.spectra import DEFAULT_BANDS, power_spectral_density
-from cosim.correlation.spectral import complex_lines
+from cosim.correlation.spectral import complex_lines, merge_lines
 
 if TYPE_CHECKING:
     from cosim.correlation.loop import Correlator
@@ -127,11 +127,8 @@ def build(cor: Correlator) -> dict:
     before, after = cor.baseline, cor.final
     w = cor.win["full"]
     strong = cor.strong_lines("full", count=10)
-    line_set: list[float] = []
     explained = [x for a in cor.accepted for x in a.proposal.signature]
-    for fr in sorted(strong + explained):
-        if not line_set or fr - line_set[-1] > cor.s.line_tol_bins * w.bin_hz:
-            line_set.append(float(fr))
+    line_set = [float(fr) for fr in merge_lines(strong + explained, cor.s.line_tol_bins * w.bin_hz)]
     effects_added, parameter_updates = [], []
     latest = {}  # hardware identification (cosim.correlation.identify): a later joint refit supersedes
     for ident in cor.identified:

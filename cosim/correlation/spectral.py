@@ -42,6 +42,15 @@ def complex_lines(x: np.ndarray, fs: float, freqs, t0: float = 0.0) -> np.ndarra
     return out
 
 
+def merge_lines(freqs, tol: float) -> list[float]:
+    """Hz: ``freqs`` sorted, a line within ``tol`` of the one kept before it dropped (one flat-top main lobe)."""
+    out: list[float] = []
+    for fr in sorted(freqs):
+        if not out or fr - out[-1] > tol:
+            out.append(fr)
+    return out
+
+
 def detection_threshold(n_bins: int, alpha: float) -> float:
     """Ratio to the local median amplitude that a noise bin exceeds with family-wise probability
     ``alpha`` over ``n_bins``.
