@@ -99,7 +99,7 @@ def cmd_run(args) -> int:
               f"median {c['p50'] * 1e6:.3g} us, p99 {c['p99'] * 1e6:.3g} us, max {c['max'] * 1e6:.3g} us of a "
               f"{rt['interval_budget_s'] * 1e6:.3g} us budget (load {rt['load']:.2f})")
     total = time.perf_counter() - t0
-    print(f"  total {total:.1f} s wall: simulation {result.wall_time:.1f} s, loading, results, analysis and "
+    print(f"  total {total:.1f} s wall: simulation {result.wall_time:.3g} s, loading, results, analysis and "
           f"figures {max(total - result.wall_time, 0.0):.1f} s")
     if not result.completed:
         print(f"error: {result.error} (results up to the failure are in {out})", file=sys.stderr)
