@@ -79,3 +79,42 @@ def test_sigterm_never_replaces_a_complete_run(all_fmus, tmp_path):
     assert (partial / "INCOMPLETE").exists()
     assert "terminated" in (partial / "INCOMPLETE").read_text()
     assert list(tmp.iterdir()) == []
+
+
+def test_a_signal_inside_a_units_start_up_stays_a_termination(all_fmus, monkeypatch):
+    """A Python FMU runs its model's import in our interpreter, so a SIGTERM that lands there is
+    raised inside the FMU's code, which reports it as its own failure to instantiate (the race
+    that made the start-up case above exit 2 once in a while).  Held as a flag while the units
+    start, it ends the run as a termination, with every unit freed."""
+    from conftest import load_with_fmus
+
+    from cosim.engine.execution import Execution
+    from cosim.errors import InputError, Terminated
+    from cosim.model.system import System
+
+    sc = load_with_fmus("breadboard.toml", all_fmus, {"experiment.stop": 0.01})
+    ex = Execution(System(sc), progress=False)
+    victim = list(ex.units.values())[1]
+    real = victim.instantiate
+
+    def swallowing_instantiate():  # what pythonfmu's wrapper does with an exception in the model's code
+        real()
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+        except BaseException as exc:
+            raise InputError(f"cannot instantiate: {exc!r}") from None
+
+    monkeypatch.setattr(victim, "instantiate", swallowing_instantiate)
+
+    def raise_terminated(signum, frame):  # the command line's SIGTERM handler
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        with pytest.raises(Terminated):
+            ex.start()
+        assert signal.getsignal(signal.SIGTERM) is raise_terminated
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert not any(u._instantiated for u in ex.units.values())

@@ -165,6 +165,24 @@ class Execution:
         """Instantiate, set parameters, initialise and make the initial outputs consistent."""
         sc = self.system.scenario
         t0, t1 = self.exp.start, self.exp.stop
+        # A signal that lands while a unit's code runs (a Python FMU imports its model in the
+        # same interpreter) would be raised inside that code, and the FMU reports it as its own
+        # failure ("cannot instantiate"): held here as a flag, raised once the units are ready.
+        interrupt = _Interrupt()
+        interrupt.install()
+        try:
+            self._start(sc, t0, t1)
+        except BaseException:
+            if interrupt.flag:  # what failed was the signal reaching a unit's code
+                raise interrupt.exception() from None
+            raise
+        finally:
+            interrupt.restore()
+        if interrupt.flag:
+            self.free()
+            raise interrupt.exception()
+
+    def _start(self, sc, t0: float, t1: float) -> None:
         try:
             for u in self.units.values():
                 u.instantiate()
@@ -235,43 +253,51 @@ class Execution:
         """Run from start to stop.  On a unit failure or Ctrl-C, stop, free every unit and
         return what was recorded with ``completed = False`` and the reason."""
         exp, alg, w = self.exp, self.algorithm, self.wiring
-        if not self._started:
-            self.start()
-        t_wall = _time.perf_counter()
-        columns, rec_idx = self._record_plan()
-        n_steps = int(round((exp.stop - exp.start) / exp.step))
-        if n_steps < 1:
-            raise InputError("experiment: stop - start is shorter than one step",
-                             file=str(self.system.scenario.path))
-        variable = alg.variable_step
-        dec = self.decimation
-        bonds = BondMonitor(self.system.bonds, w.U, w.Y, w.y_index, w.u_index)
-        bond_cols = BondLedger.columns(bonds.bonds)
-        cap = max(n_steps // dec + 2, 1024) if variable else n_steps // dec + 2
-        check_memory(cap, len(columns) + len(bond_cols) + 1, self.system.scenario)
-        recorder = Recorder(w.Y, rec_idx, len(bond_cols), dec, cap, exp.start, every_step=variable)
-        ledger = BondLedger(bonds, recorder, None if variable else exp.step, min(n_steps, BLOCK))
-        progress = Progress(None if variable else n_steps) if self.progress else None
-        if progress is not None and progress.bar is None:  # no tqdm: no bar
-            progress = None
-        # real time (experiment.real_time = F > 0): the pacer comes last, so a step's cost includes the observers
-        pacer = None
-        if exp.real_time:
-            every = 1 if variable else steps_per_deadline(exp.step)
-            pacer = RealTimePacer(exp.real_time, every, cap if variable else n_steps // every + 1)
-        col_units = self.column_units(columns + bond_cols, bonds.bonds)
-        # the rows stream to the sink as they are recorded; not in real time, where writing a second of
-        # rows (~0.2 s for the flight chain) would miss every deadline of that time: written at the end
-        stream = Stream(self.sink, recorder, columns + bond_cols, col_units, BLOCK, self.stream_interval_s,
-                        ledger=ledger if bonds.n else None) if self.sink is not None and pacer is None else None
-        observers = [recorder] + ([ledger] if bonds.n else []) + ([stream] if stream is not None else []) \
-            + ([progress] if progress is not None else []) + self._observers + ([pacer] if pacer is not None else [])
-        alg.initialize()
-        native = self._native_loop(alg.native_schedule(), recorder, ledger)
-        self.step_loop = "native" if native is not None else "python"
-        state = _State(exp.start)
+        # a signal from here on sets a flag the step loop reads: it never lands inside a unit's
+        # code (start-up, the algorithm's set-up), and the units are freed whatever happens
         interrupt = _Interrupt()
         interrupt.install()
+        try:
+            if not self._started:
+                self.start()
+            t_wall = _time.perf_counter()
+            columns, rec_idx = self._record_plan()
+            n_steps = int(round((exp.stop - exp.start) / exp.step))
+            if n_steps < 1:
+                raise InputError("experiment: stop - start is shorter than one step",
+                                 file=str(self.system.scenario.path))
+            variable = alg.variable_step
+            dec = self.decimation
+            bonds = BondMonitor(self.system.bonds, w.U, w.Y, w.y_index, w.u_index)
+            bond_cols = BondLedger.columns(bonds.bonds)
+            cap = max(n_steps // dec + 2, 1024) if variable else n_steps // dec + 2
+            check_memory(cap, len(columns) + len(bond_cols) + 1, self.system.scenario)
+            recorder = Recorder(w.Y, rec_idx, len(bond_cols), dec, cap, exp.start, every_step=variable)
+            ledger = BondLedger(bonds, recorder, None if variable else exp.step, min(n_steps, BLOCK))
+            progress = Progress(None if variable else n_steps) if self.progress else None
+            if progress is not None and progress.bar is None:  # no tqdm: no bar
+                progress = None
+            # real time (experiment.real_time = F > 0): the pacer comes last, so a step's cost includes the observers
+            pacer = None
+            if exp.real_time:
+                every = 1 if variable else steps_per_deadline(exp.step)
+                pacer = RealTimePacer(exp.real_time, every, cap if variable else n_steps // every + 1)
+            col_units = self.column_units(columns + bond_cols, bonds.bonds)
+            # the rows stream to the sink as they are recorded; not in real time, where writing a second of
+            # rows (~0.2 s for the flight chain) would miss every deadline of that time: written at the end
+            stream = Stream(self.sink, recorder, columns + bond_cols, col_units, BLOCK, self.stream_interval_s,
+                            ledger=ledger if bonds.n else None) if self.sink is not None and pacer is None else None
+            observers = [recorder] + ([ledger] if bonds.n else []) + ([stream] if stream is not None else []) \
+                + ([progress] if progress is not None else []) + self._observers \
+                + ([pacer] if pacer is not None else [])
+            alg.initialize()
+            native = self._native_loop(alg.native_schedule(), recorder, ledger)
+            self.step_loop = "native" if native is not None else "python"
+        except BaseException:
+            interrupt.restore()
+            self.free()
+            raise
+        state = _State(exp.start)
         err_state = np.seterr(all="ignore")  # an overflowing unit is caught by the NaN/Inf guard
         completed, stop_reason, error = True, "completed", None
         try:
