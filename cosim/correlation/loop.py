@@ -67,8 +67,10 @@ class Settings:
     min_phase_coherence : coherence across segments of a locked effect's residual lines.
     bearing : wave-generator bearing geometry (orders a bearing ripple may take).
     identify : identify the hardware's nominal parameters (:mod:`.identify`) before the effect search.
-    prefetch : with parallel workers, make the identification's sensitivity runs beside the baseline run
-        (they do not depend on it); False: one after the other (the loop's results are the same).
+    prefetch : with parallel workers, make runs whose parameters are known before the run they would wait
+        for beside it: the identification's sensitivity runs beside the baseline run, the joint refit's
+        beside a candidate's verification run (wasted if it is rejected); False: one after the other (the
+        loop's results are the same, bit for bit).
     """
 
     alpha: float = 0.01
@@ -300,6 +302,11 @@ class Correlator:
 
     # --- model runs -----------------------------------------------------------------------------
     @property
+    def parallel(self) -> bool:
+        """Prefetch runs beside a run the loop waits for (``Settings.prefetch`` with workers to fill)."""
+        return self.s.prefetch and (self.s.workers > 1 or self.s.scheduler is not None)
+
+    @property
     def full_s(self) -> float:
         """s: the whole record (a full-length run's length of record)."""
         return len(self.t_full) / self.fs
@@ -439,9 +446,8 @@ class Correlator:
         """Run the loop; returns the final model's full-length evaluation."""
         s = self.s
         # the identification's sensitivity runs do not depend on the baseline: they fill the workers beside it
-        parallel = s.prefetch and (s.workers > 1 or s.scheduler is not None)
         cur = self.evaluate({}, align=True, beside=HardwareIdentification().sensitivity_variants(self, {})
-                            if s.identify and parallel else [])
+                            if s.identify and self.parallel else [])
         self.delay = cur.delay
         self.baseline = cur
         self.say(f"baseline model aligned with delay {self.delay * 1e3:.3f} ms; fit window "
@@ -527,6 +533,17 @@ class Correlator:
         options.sort(key=lambda o: o[0])
         return options
 
+    def _joint_variants(self, prop: Proposal, fit: Fit) -> list[dict]:
+        """The sensitivity runs of the joint refit that follows an accepted effect (:meth:`HardwareIdentification.
+        joint`): they depend on the candidate's parameters only, so they run beside its verification run (the
+        other workers would idle).  A cache warm-up: the refit asks for its own runs and finds them here."""
+        if not (self.s.identify and self.parallel) or \
+                prop.effect.coordinates(self, {**fit.params, **prop.fixed}) is None:
+            return []
+        after = Evaluation(fit.params, {}, self.delay)  # what the variants read of it: its parameters
+        return HardwareIdentification().sensitivity_variants(self, fit.params) + \
+            prop.effect.variants(self, prop, after)
+
     def _verify(self, rnd, prop, fit, cur, lines, r_cur, k_total):
         """Refine, verify by a full-length run and falsify; the accepted effect or None."""
         eff = prop.effect
@@ -536,7 +553,7 @@ class Correlator:
         if reason is None:
             # an effect that is not locked to the drive (a mount) also shifts the phase of every line:
             # the alignment delay, a nuisance parameter of the facility's chain, is estimated anew
-            ev = self.evaluate(fit.params, align=not eff.locked)
+            ev = self.evaluate(fit.params, align=not eff.locked, beside=self._joint_variants(prop, fit))
             dbic = criteria.delta_bic(self.objective(ev, lines), r_cur, k_total + fit.k, k_total, prop.searched)
             reason = None if dbic <= -self.s.bic_threshold else \
                 f"verified dBIC {dbic:+.1f} does not pay for its {fit.k} parameters"
