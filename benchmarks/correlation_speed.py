@@ -18,8 +18,9 @@ load:
   error, each round of candidates, verification; from ``Correlator.progress``).
 
 ``--before``: the correlation also without its prefetch (``Settings.prefetch = False``: the
-identification's sensitivity runs after the baseline instead of beside it), first, on the same
-record and load, with both fits compared.
+identification's sensitivity runs after the baseline instead of beside it, and the joint refit's
+after an accepted candidate's verification run instead of beside it), first, on the same record and
+load, with both fits compared.
 
 ``--dask N ...``: the same correlation on a fresh ``distributed.LocalCluster`` of N worker processes
 (one thread each) per N, through ``Settings.scheduler`` (``cosim correlate --scheduler``), next to
@@ -152,7 +153,7 @@ def main() -> int:
     ap.add_argument("--out", help="folder for the record and the run (default: a temporary folder)")
     ap.add_argument("--json", help="write the measurements here as JSON")
     ap.add_argument("--before", action="store_true",
-                    help="also the correlation without the runs beside the baseline (Settings.prefetch=False), first")
+                    help="also the correlation without its prefetch (Settings.prefetch=False), first")
     ap.add_argument("--dask", type=int, nargs="+", metavar="N",
                     help="instead: the correlation on a dask LocalCluster of each N workers, next to the local pool")
     args = ap.parse_args()
@@ -180,7 +181,7 @@ def main() -> int:
     print(f"  model run alone (in process, Tz):    {run_model:7.1f} s")
     for prefetch in ((False, True) if args.before else (True,)):
         corr, phases, rep = time_correlation(record, args.workers, prefetch=prefetch)
-        name = "with the runs beside the baseline" if prefetch else "one phase after the other (before)"
+        name = "with the prefetch" if prefetch else "one phase after the other (no prefetch)"
         out["correlations"].append({
             "variant": name, "prefetch": prefetch, "correlate_wall_s": round(corr, 2),
             "ratio_to_cosim_run": round(corr / run_cli, 2), "ratio_to_model_run": round(corr / run_model, 2),
