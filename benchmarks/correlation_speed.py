@@ -1,7 +1,8 @@
 """What a correlation costs, in model runs: ``cosim correlate`` on a 30 s test-bench record next to
 one ``cosim run`` of the same breadboard for the record's length plus its drive time, in one run.
 
-    python benchmarks/correlation_speed.py [--duration 30] [--workers 2] [--before] [--out DIR] [--json FILE]
+    python benchmarks/correlation_speed.py [--duration 30] [--workers 2] [--before] [--repeat N] [--out DIR]
+                                           [--json FILE]
     python benchmarks/correlation_speed.py --dask 1 2 4 [--duration 10]
 
 The record comes from the test bench's hardware emulator (``cosim.testbench.emulate_record``: physics
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -154,6 +156,8 @@ def main() -> int:
     ap.add_argument("--json", help="write the measurements here as JSON")
     ap.add_argument("--before", action="store_true",
                     help="also the correlation without its prefetch (Settings.prefetch=False), first")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="alternating repetitions of every variant (and of the cosim run); medians reported")
     ap.add_argument("--dask", type=int, nargs="+", metavar="N",
                     help="instead: the correlation on a dask LocalCluster of each N workers, next to the local pool")
     args = ap.parse_args()
@@ -171,21 +175,41 @@ def main() -> int:
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=2))
         return 0
-    run_cli, stop = time_cli_run(record, folder / "run")
-    run_model = time_model_run(record)
-    out = {"record_s": args.duration, "run_stop_s": stop, "workers": args.workers,
-           "cosim_run_wall_s": round(run_cli, 2), "model_run_wall_s": round(run_model, 2), "correlations": []}
+    variants = (False, True) if args.before else (True,)
+    names = {True: "with the prefetch", False: "one phase after the other (no prefetch)"}
+    cli_s, model_s, corr_s = [], [], {v: [] for v in variants}
+    runs: dict[bool, list] = {v: [] for v in variants}
+    stop = 0.0
+    for rep_i in range(args.repeat):  # alternating, so that a change of the machine's load hits every variant
+        t_cli, stop = time_cli_run(record, folder / "run")
+        cli_s.append(t_cli)
+        model_s.append(time_model_run(record))
+        for prefetch in variants:
+            corr, phases, rep = time_correlation(record, args.workers, prefetch=prefetch)
+            corr_s[prefetch].append(corr)
+            runs[prefetch].append((phases, rep))
+            print(f"  [{rep_i + 1}/{args.repeat}] cosim run {t_cli:.1f} s; cosim correlate, {names[prefetch]}: "
+                  f"{corr:.1f} s", flush=True)
+    run_cli, run_model = statistics.median(cli_s), statistics.median(model_s)
+    out = {"record_s": args.duration, "run_stop_s": stop, "workers": args.workers, "repeat": args.repeat,
+           "cosim_run_wall_s": round(run_cli, 2), "model_run_wall_s": round(run_model, 2),
+           "cosim_run_wall_s_all": [round(x, 2) for x in cli_s], "model_run_wall_s_all": [round(x, 2) for x in model_s],
+           "correlations": []}
     print(f"record {args.duration:g} s (+ drive {stop - args.duration:.2f} s); correlation with {args.workers} "
-          f"worker(s)")
+          f"worker(s); medians of {args.repeat} alternating runs")
     print(f"  cosim run (new process, no figures): {run_cli:7.1f} s")
     print(f"  model run alone (in process, Tz):    {run_model:7.1f} s")
-    for prefetch in ((False, True) if args.before else (True,)):
-        corr, phases, rep = time_correlation(record, args.workers, prefetch=prefetch)
-        name = "with the prefetch" if prefetch else "one phase after the other (no prefetch)"
+    for prefetch in variants:
+        corr = statistics.median(corr_s[prefetch])
+        walls = corr_s[prefetch]
+        phases, rep = runs[prefetch][min(range(len(walls)), key=lambda i: abs(walls[i] - corr))]  # the median run's
+        name = names[prefetch]
         out["correlations"].append({
             "variant": name, "prefetch": prefetch, "correlate_wall_s": round(corr, 2),
+            "correlate_wall_s_all": [round(x, 2) for x in corr_s[prefetch]],
             "ratio_to_cosim_run": round(corr / run_cli, 2), "ratio_to_model_run": round(corr / run_model, 2),
-            "phases": phases, "fitted": fitted(rep)})
+            "phases": phases, "fitted": fitted(rep),
+            "same_fit_every_run": all(fitted(r) == fitted(rep) for _, r in runs[prefetch])})
         print(f"  cosim correlate, {name}: {corr:7.1f} s = {corr / run_cli:.1f} cosim runs "
               f"= {corr / run_model:.1f} model runs")
         print(f"    {'phase':<42} {'runs':>5} {'elapsed s':>10} {'simulated s':>12}")
