@@ -171,9 +171,8 @@ class Campaign:
     def run(self) -> list[Evaluation]:
         """Run the joint loop; returns each record's final full-length evaluation."""
         s, hw = self.s, HardwareIdentification()
-        parallel = s.prefetch and (s.workers > 1 or s.scheduler is not None)
         beside = [(m.runner, v, m.fit_s) for m in self.members for v in hw.sensitivity_variants(m, {})] \
-            if s.identify and parallel else []
+            if s.identify and self.members[0].parallel else []
         run_batch([(m.runner, {}, m.full_s) for m in self.members] + beside)
         cur = []
         for m in self.members:
