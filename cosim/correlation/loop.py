@@ -35,6 +35,7 @@ from scipy import signal
 
 import cosim.correlation.criteria as criteria
 import cosim.correlation.falsify as falsify
+import cosim.correlation.rivals as rivals
 from cosim.analysis.drive_orders import DriveFrequencies
 from cosim.analysis.records import Record
 from cosim.correlation.effects import BearingGeometry, Effect, Fit, Proposal, catalogue
@@ -477,10 +478,17 @@ class Correlator:
                                 f"{f' (searched {prop.searched})' if prop.searched > 1 else ''}, signature "
                                 f"{[round(x, 3) for x in prop.signature]} Hz")
             accepted = None
-            for dbic_pred, prop, fit in options[: s.max_verified]:
+            for i, (dbic_pred, prop, fit) in enumerate(options[: s.max_verified]):
                 if dbic_pred > -s.bic_threshold:
                     break
+                if self.was_rejected(prop.effect.label()):  # refused with a rival it could not be told from
+                    continue
                 accepted = self._verify(rnd, prop, fit, cur, lines, r_cur, k_total)
+                rival = rivals.rival(self, options, i) if accepted is not None else None
+                if rival is not None:  # a candidate as good on the same lines: verified too, then decided
+                    _, rprop, rfit = rival
+                    accepted = rivals.settle_tie(self, rnd, accepted, self._verify(rnd, rprop, rfit, cur, lines,
+                                                                                    r_cur, k_total), rprop)
                 if accepted is not None:
                     break
             best_pred = f"best predicted dBIC {options[0][0]:+.1f} ({options[0][1].effect.label()})" if options \
@@ -510,6 +518,9 @@ class Correlator:
             self.phase_done(f"round {rnd}", f"{summary}; kept {acc.proposal.effect.label()}")
         self.final = cur
         return cur
+
+    def was_rejected(self, label: str) -> bool:
+        return any(r["label"] == label for r in self.rejected)
 
     def _options(self, cur, residual, lines, r_cur, k_total) -> list[tuple[float, Proposal, Fit]]:
         props = []
