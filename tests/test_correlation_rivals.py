@@ -18,7 +18,7 @@ F_E = 20.0  # Hz, electrical frequency of the stand-in record
 
 
 def _ctx():
-    ctx = SimpleNamespace(s=Settings(), tol_hz=0.4, rejected=[], notes=[], log=[])
+    ctx = SimpleNamespace(s=Settings(), tol_hz=0.4, rejected=[], tied=[], notes=[], log=[])
     ctx.say = ctx.log.append
     ctx.note = ctx.notes.append
     ctx.was_rejected = lambda label: any(r["label"] == label for r in ctx.rejected)
@@ -91,3 +91,21 @@ def test_a_rival_that_fails_its_tests_leaves_the_first_standing():
     first = _accepted(_option(*OFFSET, -120.0), -150.0)
     assert rivals.settle_tie(ctx, 1, first, None, _option(*K2, -118.0)[1]) is first
     assert ctx.rejected == [] and ctx.notes == []
+
+
+K4 = ("torque_harmonic (K=4)", (3, 5))
+
+
+def test_a_third_candidate_on_the_lines_of_a_refused_pair_must_beat_the_pair_by_the_threshold():
+    ctx = _ctx()
+    first, second = _option(*K2, -123.8), _option(*OFFSET, -119.7)
+    assert rivals.settle_tie(ctx, 1, _accepted(first, -150.0), _accepted(second, -146.0), second[1]) is None
+    third = _option(*K4, -118.0)  # 3 f_e and 5 f_e: lines of the offset
+    assert rivals.against_tied(ctx, 1, _accepted(third, -152.0)) is None
+    assert ctx.rejected[-1]["label"] == K4[0] and "cannot be told from" in ctx.rejected[-1]["reason"]
+    clearly = _accepted(third, -160.0)  # better than both by more than 6
+    assert rivals.against_tied(ctx, 1, clearly) is clearly
+    other_lines = _accepted(_option(*GAIN, -118.0), -140.0)
+    assert rivals.against_tied(ctx, 1, other_lines) is other_lines
+    next_round = _accepted(third, -152.0)  # another round: another residual, criteria not comparable
+    assert rivals.against_tied(ctx, 2, next_round) is next_round

@@ -202,6 +202,7 @@ class Correlator:
         self.accepted: list[Accepted] = []
         self.identified: list[Identification] = []
         self.rejected: list[dict] = []
+        self.tied: list[dict] = []  # candidates refused for a rival of the same round (cosim.correlation.rivals)
         self.notes: list[str] = []
         self.log: list[str] = []
         self.echo = None  # callable(str): progress lines as the loop goes (the command line prints them)
@@ -483,7 +484,7 @@ class Correlator:
                     break
                 if self.was_rejected(prop.effect.label()):  # refused with a rival it could not be told from
                     continue
-                accepted = self._verify(rnd, prop, fit, cur, lines, r_cur, k_total)
+                accepted = rivals.against_tied(self, rnd, self._verify(rnd, prop, fit, cur, lines, r_cur, k_total))
                 rival = rivals.rival(self, options, i) if accepted is not None else None
                 if rival is not None:  # a candidate as good on the same lines: verified too, then decided
                     _, rprop, rfit = rival

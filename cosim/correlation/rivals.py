@@ -37,10 +37,36 @@ def rival(ctx: Correlator, options: list[tuple[float, Proposal, Fit]], i: int
         d, p, _ = option
         if d > -thr or d - d0 >= thr:
             break
-        shared = any(abs(a - b) <= ctx.tol_hz for a in p0.signature for b in p.signature)
-        if shared and not ctx.was_rejected(p.effect.label()):
+        if _shares(ctx, p0.signature, p.signature) and not ctx.was_rejected(p.effect.label()):
             return option
     return None
+
+
+def _shares(ctx: Correlator, sig_a, sig_b) -> bool:
+    return any(abs(a - b) <= ctx.tol_hz for a in sig_a for b in sig_b)
+
+
+def against_tied(ctx: Correlator, rnd: int, verified: tuple[Accepted, Evaluation] | None
+                 ) -> tuple[Accepted, Evaluation] | None:
+    """A verified candidate, unless a pair refused earlier in the same round for a tie explains one of its
+    lines and it does not verify better than that pair by ``bic_threshold``: it cannot be told from them
+    either (a third effect on the same lines, ranked below two it cannot be told from).  Rejected then."""
+    if verified is None:
+        return None
+    a = verified[0]
+    thr = ctx.s.bic_threshold
+    for t in ctx.tied:
+        if t["round"] == rnd and _shares(ctx, a.proposal.signature, t["signature_hz"]) and \
+                a.delta_bic > t["delta_bic"] - thr:
+            label = a.proposal.effect.label()
+            ctx.rejected.append({"label": label, "name": a.proposal.effect.name, "values": a.fit.values,
+                                 "signature_hz": [float(x) for x in a.proposal.signature],
+                                 "reason": f"cannot be told from {t['label']} on this record (verified dBIC "
+                                           f"{a.delta_bic:+.1f} against {t['delta_bic']:+.1f}, within {thr:g})"})
+            ctx.say(f"round {rnd}: {label} not kept: it explains lines of {t['label']}, which it cannot be "
+                    f"told from (verified dBIC {a.delta_bic:+.1f} against {t['delta_bic']:+.1f})")
+            return None
+    return verified
 
 
 def settle_tie(ctx: Correlator, rnd: int, first: tuple[Accepted, Evaluation],
@@ -75,6 +101,8 @@ def settle_tie(ctx: Correlator, rnd: int, first: tuple[Accepted, Evaluation],
         ctx.rejected.append({"label": acc.proposal.effect.label(), "name": acc.proposal.effect.name,
                               "values": acc.fit.values, "reason": why.format(other=other),
                               "signature_hz": [float(x) for x in acc.proposal.signature]})
+        ctx.tied.append({"round": rnd, "label": acc.proposal.effect.label(), "delta_bic": acc.delta_bic,
+                         "signature_hz": list(acc.proposal.signature)})
     ctx.note(f"{la} and {lb} explain the lines at {shared} Hz equally well on this record (verified dBIC "
               f"{a.delta_bic:+.1f} and {b.delta_bic:+.1f}): neither is added, the lines stay unexplained")
     return None
