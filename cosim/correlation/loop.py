@@ -506,6 +506,7 @@ class Correlator:
                     break
                 continue
             acc, ev = accepted
+            self.say(f"round {rnd}: {'corrected' if acc.proposal.update else 'added'} {acc.proposal.effect.label()}")
             self.accepted.append(acc)
             self.delay = ev.delay
             k_total += acc.fit.k
@@ -583,9 +584,8 @@ class Correlator:
                                   "signature_hz": [float(x) for x in prop.signature]})
             self.say(f"round {rnd}: {eff.label()} {_short(fit.values)} rejected: {reason}")
             return None
-        self.say(f"round {rnd}: {'corrected' if prop.update else 'added'} {eff.label()} {_short(fit.values)} "
-                        f"(verified dBIC {dbic:+.1f}; explains {100 * frac:.0f} % of its residual in the fit window, "
-                        f"{100 * held:.0f} % held out)")
+        self.say(f"round {rnd}: {eff.label()} {_short(fit.values)} passes its tests (verified dBIC {dbic:+.1f}; "
+                 f"explains {100 * frac:.0f} % of its residual in the fit window, {100 * held:.0f} % held out)")
         return Accepted(prop, fit, dbic, frac, held), ev
 
 
