@@ -49,3 +49,14 @@ def test_slow_record_says_which_band_it_can_show(all_fmus, tmp_path):
                    for n in cor.notes), cor.notes
     finally:
         cor.runner.close()
+
+
+def test_a_record_without_a_load_channel_is_refused_with_its_columns(all_fmus, tmp_path, capsys):
+    rec = _record(tmp_path, 2000.0, 3.0)
+    rec.write_text(rec.read_text().replace("time,Tz", "time,torque", 1))
+    (tmp_path / "r.toml").write_text(SIDECAR.replace('channels = { Tz = "N.m" }', 'channels = { torque = "N.m" }'))
+    out = tmp_path / "out"
+    assert main(["correlate", str(rec), "-o", str(out), "--fmu-dir", str(all_fmus), "--workers", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "no interface-load channel" in err and "Tz" in err and "its columns: torque" in err, err
+    assert str(rec) in err and not out.exists()

@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import ROOT
 from fixtures_hostile import model_description, rewrite_fmu
@@ -436,3 +437,22 @@ def test_measured_record_of_the_test_team_loads():
     measured = Path(__file__).resolve().parents[1] / "examples" / "measured" / "E1.csv"
     r = read_record(measured, require_sidecar=True)
     assert abs(r.fs - 2000.0) < 1e-6 and "Tz" in r.channels
+
+
+@pytest.mark.parametrize("fs", [3000.0, 6000.0, 1024.0])
+def test_time_printed_to_the_microsecond_is_uniform_at_rates_that_are_not_a_whole_number_of_it(tmp_path, fs):
+    """A facility that prints time to 1 us writes steps of 333 and 334 us at 3000 Hz: uniform sampling
+    rounded by the print (up to 1 % of a step), with the rate read from the record's span, not from the
+    median step (3003 Hz).  A sample that is missing is still refused."""
+    t = np.arange(int(2 * fs)) / fs
+    text = "time,Tz\n" + "".join(f"{ti:.6f},{1e-3 * np.sin(40 * ti):.6e}\n" for ti in t)
+    path = tmp_path / "rec.csv"
+    path.write_text(text)
+    rec = read_record(path)
+    assert rec.fs == pytest.approx(fs, rel=1e-6)
+    gap = text.splitlines(keepends=True)
+    del gap[100]  # one sample lost at line 100 of the file
+    path.write_text("".join(gap))
+    with pytest.raises(InputError, match="not uniformly sampled") as err:
+        read_record(path)
+    assert err.value.line == 101  # the sample after the gap

@@ -64,7 +64,9 @@ class Record:
 
     @property
     def fs(self) -> float:
-        return 1.0 / float(np.median(np.diff(self.time)))
+        """Hz: the sampling rate, from the record's span (the median step of times printed to a few
+        digits is off by their rounding: 3000 Hz printed to 1 us has a median step of 334 us)."""
+        return (len(self.time) - 1) / float(self.time[-1] - self.time[0])
 
     def load_channels(self) -> dict[str, np.ndarray]:
         """Channels that are interface loads, keyed by their load name (``Tz``...)."""
@@ -125,6 +127,7 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
                 dup = next(h for h in header if header.count(h) > 1)
                 raise InputError(f"duplicate column name {dup!r} in the header", file=name, line=1)
             n = len(header)
+            quantum = 0.0  # s: the coarsest resolution the time column is printed with
             for row in reader:
                 lineno = reader.line_num
                 if not row or all(not c.strip() for c in row):
@@ -141,6 +144,7 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
                     raise InputError(f"{header[j]} is {vals[j]} (NaN/Inf not allowed)", file=name, line=lineno)
                 rows.append(vals)
                 lines.append(lineno)
+                quantum = max(quantum, _printed_quantum(row[0]))
     except UnicodeDecodeError as exc:
         raise InputError(f"not a UTF-8 text CSV file: {exc.reason} at byte {exc.start}", file=name) from None
     except csv.Error as exc:
@@ -162,11 +166,16 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
         i = int(np.flatnonzero(dt <= 0)[0])
         raise InputError(f"time is not increasing ({t[i]} then {t[i + 1]})", file=name, line=lines[i + 1])
     med = float(np.median(dt))
-    dev = np.abs(dt - med) > uniform_rtol * med
+    # printed steps are the true step rounded down or up to a unit of the last printed digit (3000 Hz
+    # printed to 1 us: steps of 333 and 334 us): one unit from the median, allowed up to 1 % of a step
+    # (a phase error of 0.025 rad at 0.4 fs); the rounding of a coarser print cannot be told from jitter
+    tol = max(uniform_rtol * med, min(1.01 * quantum, 0.01 * med))
+    dev = np.abs(dt - med) > tol
     if np.any(dev):
         i = int(np.flatnonzero(dev)[0])
+        coarse = f" (time printed to {quantum:.3g} s: print more decimals)" if quantum > 0.01 * med else ""
         raise InputError(f"time is not uniformly sampled: step {dt[i]:.9g} s at t = {t[i]:.9g} s, "
-                         f"expected {med:.9g} s", file=name, line=lines[i + 1])
+                         f"expected {med:.9g} s{coarse}", file=name, line=lines[i + 1])
     channels = {h: data[:, j] for j, h in enumerate(header) if j > 0}
     sidecar = read_sidecar(path, required=require_sidecar)
     units.pop("time", None)
@@ -190,10 +199,22 @@ def read_record(path: str | Path, require_sidecar: bool = False, uniform_rtol: f
                                  file=str(side), line=line)
             units.setdefault(ch, unit)
         fs_side = sidecar.get("test", {}).get("sampling_rate")
-        if fs_side and abs(fs_side * med - 1.0) > 1e-3:
+        span = float(t[-1] - t[0]) / (len(t) - 1)  # the mean step: free of the print's rounding
+        if fs_side and abs(fs_side * span - 1.0) > 1e-3:
             raise InputError(f"sidecar sampling_rate {fs_side} Hz disagrees with the time column "
-                             f"({1 / med:.6g} Hz)", file=str(side), line=find_line(text, "test", "sampling_rate"))
+                             f"({1 / span:.6g} Hz)", file=str(side), line=find_line(text, "test", "sampling_rate"))
     return Record(path, t, channels, sidecar, units)
+
+
+def _printed_quantum(text: str) -> float:
+    """s: one unit of the last digit ``text`` is printed with (``"0.000333"``: 1e-6, ``"3.33e-04"``: 1e-6)."""
+    t = text.strip().lower()
+    mant, _, exp = t.partition("e")
+    decimals = len(mant.partition(".")[2])
+    try:
+        return 10.0 ** ((int(exp) if exp else 0) - decimals)
+    except (ValueError, OverflowError):
+        return 0.0
 
 
 def _is_float(s: str) -> bool:

@@ -37,7 +37,7 @@ import cosim.correlation.criteria as criteria
 import cosim.correlation.falsify as falsify
 import cosim.correlation.rivals as rivals
 from cosim.analysis.drive_orders import DriveFrequencies
-from cosim.analysis.records import Record
+from cosim.analysis.records import LOAD_CHANNELS, Record
 from cosim.correlation.effects import BearingGeometry, Effect, Fit, Proposal, catalogue
 from cosim.correlation.fit import transfer_error
 from cosim.correlation.identify import HardwareIdentification, Identification
@@ -171,6 +171,10 @@ class Correlator:
         self.scenario = sc
         self.roles = unit_roles(sc)
         chans = record.load_channels()
+        if not chans:
+            raise InputError(f"the record has no interface-load channel to compare with the model (a column "
+                             f"named {', '.join(LOAD_CHANNELS)}); its columns: {', '.join(record.channels)}",
+                             file=str(record.path))
         if channel:
             if channel not in chans:
                 raise InputError(f"record has no channel {channel!r}", file=str(record.path))

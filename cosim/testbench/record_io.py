@@ -53,7 +53,7 @@ def write_record(stem: Path, point: TestPoint, facility: Facility, tr: np.ndarra
     with open(csv, "w") as fh:
         fh.write("time,Tz\n")
         for ti, yi in zip(tr, y, strict=True):
-            fh.write(f"{ti:.6f},{yi:.6e}\n")
+            fh.write(f"{ti:.9f},{yi:.6e}\n")
     side = f"""# Synthetic micro-vibration record (cosim.testbench).
 [test]
 description = "{point.description}"
