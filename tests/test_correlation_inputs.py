@@ -60,3 +60,25 @@ def test_a_record_without_a_load_channel_is_refused_with_its_columns(all_fmus, t
     err = capsys.readouterr().err
     assert "no interface-load channel" in err and "Tz" in err and "its columns: torque" in err, err
     assert str(rec) in err and not out.exists()
+
+
+def test_a_misspelt_sidecar_key_is_said_and_the_inertia_used_is_reported(all_fmus, tmp_path):
+    from cosim.analysis.records import sidecar_warnings
+
+    rec = _record(tmp_path, 2000.0, 3.0)
+    side = tmp_path / "r.toml"
+    side.write_text(side.read_text().replace("dummy_inertia = 0.5", "dummy_inerta = 1.0").replace(
+        "[test]", "[test]\noperator = \"A. N. Other\""))
+    record = read_record(rec, require_sidecar=True)
+    warnings = sidecar_warnings(record)
+    assert len(warnings) == 1, warnings  # the misspelling, not the key that resembles none
+    assert "unknown key 'dummy_inerta' in [load] (did you mean 'dummy_inertia'?)" in warnings[0]
+    assert warnings[0].startswith(f"{side}:")
+    cor = Correlator(record, fmu_dir=all_fmus)
+    try:
+        assert warnings[0] in cor.notes
+        from cosim.correlation.report import dummy_inertia
+
+        assert dummy_inertia(cor) == pytest.approx(cor.nominal("hd", "load_inertia"))
+    finally:
+        cor.runner.close()

@@ -256,6 +256,36 @@ SIDECAR_TYPES = {
     ("load", "dummy_inertia"): (lambda v: _is_number(v) and v > 0, "a positive number (kg m^2)"),
     ("facility", "torque_noise_floor"): (lambda v: _is_number(v) and v >= 0, "a number >= 0 (N.m rms)"),
 }
+def sidecar_warnings(rec: Record) -> list[str]:
+    """One line per key of a known section of the record's sidecar that is not a key of the format
+    but close to one (``dummy_inerta``): a misspelling, ignored like any unknown key, so the run uses
+    the scenario's value.  Unknown keys that resemble no key (``operator``) pass without a word."""
+    import difflib
+
+    from cosim.model.scenario import find_line
+
+    side = rec.path.with_suffix(".toml")
+    text = _sidecar_text(side)
+    known: dict[str, set[str]] = {}
+    for section, key in SIDECAR_TYPES:
+        known.setdefault(section, set()).add(key)
+    out = []
+    for section, keys in known.items():
+        table = rec.sidecar.get(section)
+        if not isinstance(table, dict):
+            continue
+        for key in table:
+            if key in keys:
+                continue
+            close = difflib.get_close_matches(key, sorted(keys), n=1, cutoff=0.8)
+            if close:
+                line = find_line(text, section, key)
+                where = f"{side}:{line}" if line else str(side)
+                out.append(f"{where}: unknown key {key!r} in [{section}] (did you mean {close[0]!r}?): ignored, "
+                           f"the scenario's value is used")
+    return out
+
+
 def read_sidecar(csv_path: Path, required: bool = False) -> dict:
     """The TOML sidecar of a record (same stem), validated for the keys a correlation needs.
 

@@ -55,6 +55,9 @@ def correlate(record_path: str | Path | list[str | Path], out_dir: str | Path, s
     cor = Correlator(rec, Path(scenario) if scenario else None, Path(fmu_dir) if fmu_dir else None, settings)
     cor.echo = echo
     cor.progress = progress
+    if echo is not None:  # what the record's set-up noted (a misspelt sidecar key, a band cut short)
+        for n in cor.notes:
+            echo(f"note: {n}")
     # staged and locked as a run's results: a second correlation into the same folder is refused, an
     # interrupted one leaves its staging marked INCOMPLETE, a finished one replaces the folder whole
     with folder as staged:

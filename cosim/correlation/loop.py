@@ -37,7 +37,7 @@ import cosim.correlation.criteria as criteria
 import cosim.correlation.falsify as falsify
 import cosim.correlation.rivals as rivals
 from cosim.analysis.drive_orders import DriveFrequencies
-from cosim.analysis.records import LOAD_CHANNELS, Record
+from cosim.analysis.records import LOAD_CHANNELS, Record, sidecar_warnings
 from cosim.correlation.effects import BearingGeometry, Effect, Fit, Proposal, catalogue
 from cosim.correlation.fit import transfer_error
 from cosim.correlation.identify import HardwareIdentification, Identification
@@ -210,6 +210,8 @@ class Correlator:
         self.notes: list[str] = []
         self.log: list[str] = []
         self.echo = None  # callable(str): progress lines as the loop goes (the command line prints them)
+        for warning in sidecar_warnings(record):  # a misspelt key: the run uses the scenario's value
+            self.note(warning)
         if 0.4 * self.fs < self.s.f_max:
             self.notes.append(f"the record is sampled at {self.fs:g} Hz: lines are compared up to 0.4 fs = "
                               f"{0.4 * self.fs:g} Hz only, not to the {self.s.f_max:g} Hz asked for (above 0.4 fs "

@@ -122,6 +122,16 @@ def within_bounds(intervals: dict[str, list[float]], bounds: dict[str, tuple[flo
     return out
 
 
+def dummy_inertia(cor: Correlator) -> float | None:
+    """kg m^2: the load inertia the model ran with (the record's, else the scenario's Harmonic Drive
+    ``load_inertia``; None without a Harmonic Drive unit)."""
+    if cor.op.dummy_inertia is not None:
+        return cor.op.dummy_inertia
+    if "hd" not in cor.roles:
+        return None
+    return float(cor.nominal("hd", "load_inertia"))
+
+
 def build(cor: Correlator) -> dict:
     """The report (``correlation_report.json``); runs the final full-length comparison."""
     before, after = cor.baseline, cor.final
@@ -165,8 +175,9 @@ def build(cor: Correlator) -> dict:
     floor_level = {ch: float(np.median(w.fl[cor.in_band(w.f)])) for ch in cor.meas_full} if cor.primary else {}
     return {
         "record": cor.rec.path.name,
-        "operating_point": {k: v for k, v in cor.op.as_dict().items()
-                            if k in ("mode", "microsteps", "peak_current", "step_rate", "direction", "temperature")},
+        "operating_point": {**{k: v for k, v in cor.op.as_dict().items()
+                               if k in ("mode", "microsteps", "peak_current", "step_rate", "direction", "temperature")},
+                            "dummy_inertia": dummy_inertia(cor)},
         "noise_floor": floor_level,
         "error_before": errors(cor, before, line_set),
         "effects_added": effects_added,
