@@ -269,3 +269,17 @@ def test_intervals_are_cut_to_the_physical_range():
     iv = within_bounds({"gain_error_coil2": [-0.344, -0.004], "offset_coil1": [-0.01, 0.02]},
                        {"gain_error_coil2": (-0.2, 0.2)})
     assert iv == {"gain_error_coil2": [-0.2, -0.004], "offset_coil1": [-0.01, 0.02]}
+
+
+def test_an_effect_whose_line_sits_on_the_output_body_resonance_is_marked_and_said():
+    from cosim.correlation.report import RESONANCE_BAND, resonance_cautions
+
+    f_res = 18.0
+    on = {"label": "phase_current_offset", "signature_hz": [17.5, 52.5, 87.5]}
+    off = {"label": "phase_gain_imbalance", "signature_hz": [35.0, 105.0]}
+    edge = {"label": "torque_harmonic (K=4)", "signature_hz": [f_res * (1 + 1.01 * RESONANCE_BAND)]}
+    notes = resonance_cautions([on, off, edge], f_res)
+    assert on["near_resonance"] == {"line_hz": 17.5, "resonance_hz": f_res}
+    assert "near_resonance" not in off and "near_resonance" not in edge
+    assert len(notes) == 1 and notes[0].startswith("phase_current_offset: its line at 17.5 Hz") and "18 Hz" in notes[0]
+    assert resonance_cautions([on], None) == []

@@ -87,7 +87,9 @@ def write_markdown(rep: dict, path: Path) -> None:
     det = rep["detection"]
     md = [f"# Correlation of {rep['record']}", "",
           f"Operating point: {op['mode']}, {op['microsteps']} microsteps, {op['peak_current']} A, "
-          f"{op['step_rate']} full steps/s, {op['temperature']} degC. Drive frequencies: "
+          f"{op['step_rate']} full steps/s, {op['temperature']} degC"
+          + (f", load inertia {op['dummy_inertia']:.4g} kg m^2" if op.get("dummy_inertia") is not None else "")
+          + ". Drive frequencies: "
           + ", ".join(f"{k} = {v:.4g} Hz" for k, v in rep["drive_frequencies_hz"].items()) + ".",
           f"Noise floor (median flat-top amplitude, {ch}): {rep['noise_floor'][ch]:.3g} {unit}. "
           f"Detection: lines {det['threshold_db_over_median_floor']:.1f} dB above the local floor "

@@ -132,6 +132,32 @@ def dummy_inertia(cor: Correlator) -> float | None:
     return float(cor.nominal("hd", "load_inertia"))
 
 
+RESONANCE_BAND = 0.1  # relative: the output-body resonance moves by ~10 % over the stiffness's +-20 % spread
+
+
+def resonance_cautions(effects_added: list[dict], f_res: float | None) -> list[str]:
+    """Mark each added effect with a signature line within :data:`RESONANCE_BAND` of the output-body
+    resonance ``f_res`` (``near_resonance``: the line and the resonance, Hz) and say what that means.
+
+    There the transfer from the effect to Tz changes by a factor of several within the resonance's
+    spread (a Q ~ 15 resonance, 10 % off in frequency): the effect's size, and an offset's split
+    between the coils, rest on the stiffness and damping the one record identified, and its interval
+    holds only the part of that the record shows (docs/correlation.md, benchmark)."""
+    out = []
+    if not f_res:
+        return out
+    for e in effects_added:
+        near = [f for f in e["signature_hz"] if abs(f - f_res) <= RESONANCE_BAND * f_res]
+        if not near:
+            continue
+        e["near_resonance"] = {"line_hz": near[0], "resonance_hz": f_res}
+        out.append(f"{e['label']}: its line at {near[0]:.4g} Hz lies within {100 * RESONANCE_BAND:.0f} % of the "
+                   f"output-body resonance ({f_res:.4g} Hz), where the transfer to Tz changes steeply with the "
+                   f"stiffness and damping: its size rests on the values this record gives them; a record at "
+                   f"another step rate (a joint correlation of both) sizes it away from the resonance")
+    return out
+
+
 def build(cor: Correlator) -> dict:
     """The report (``correlation_report.json``); runs the final full-length comparison."""
     before, after = cor.baseline, cor.final
@@ -172,6 +198,7 @@ def build(cor: Correlator) -> dict:
                                   "explained_fraction": a.explained_fraction, "held_out_fraction": a.held_out_fraction,
                                   "delta_bic": a.delta_bic, "searched": a.proposal.searched,
                                   "fixed": {k.split(".", 1)[1]: v for k, v in a.proposal.fixed.items()}})
+    notes = list(cor.notes) + resonance_cautions(effects_added, cor.output_body_resonance(after))
     floor_level = {ch: float(np.median(w.fl[cor.in_band(w.f)])) for ch in cor.meas_full} if cor.primary else {}
     return {
         "record": cor.rec.path.name,
@@ -185,7 +212,7 @@ def build(cor: Correlator) -> dict:
         "error_after": errors(cor, after, line_set),
         "unexplained": unexplained(cor, after),
         "rejected": cor.rejected,
-        "notes": cor.notes,
+        "notes": notes,
         "detection": {"false_alarm_probability": cor.s.alpha,
                       "threshold_db_over_median_floor": 20 * math.log10(cor.s_threshold),
                       "bins_tested": int(cor.in_band(cor.win["fit"].f).sum()), "band_hz": [cor.s.f_min, cor.f_hi],
