@@ -84,8 +84,20 @@ def test_a_campaign_needs_two_records(tmp_path):
 
 def test_a_record_given_twice_is_refused(tmp_path):
     a = _copy(tmp_path, "a")
-    with pytest.raises(InputError, match="given twice"):
+    with pytest.raises(InputError, match="given twice") as e:
         Campaign([a, a])
+    assert str(a.path) in str(e.value)
+
+
+def test_records_of_one_name_in_two_folders_are_named_by_their_folders():
+    from pathlib import Path
+
+    from cosim.correlation.campaign import record_names
+
+    assert record_names([Path("/lab/day1/run.csv"), Path("/lab/day2/run.csv"), Path("/lab/day2/e1.csv")]) == \
+        ["day1/run.csv", "day2/run.csv", "day2/e1.csv"]
+    assert record_names([Path("/a/x/run.csv"), Path("/b/x/run.csv")]) == ["a/x/run.csv", "b/x/run.csv"]
+    assert record_names([Path("/lab/e1.csv"), Path("/lab/e2.csv")]) == ["e1.csv", "e2.csv"]
 
 
 def test_records_of_two_configurations_are_refused_before_any_run(tmp_path, monkeypatch, all_fmus):

@@ -102,11 +102,11 @@ def correlate_campaign(record_paths: list[str | Path], out_dir: str | Path, scen
         first = camp.members[0]
         write_correlated_scenario(first, out / "correlated_scenario.toml",
                                   f"{first.scenario_path.stem} correlated jointly with {rep['record']} (at the "
-                                  f"operating point of {first.rec.path.name})")
+                                  f"operating point of {first.name})")
         (out / "correlation_report.json").write_text(json_out.dumps(rep, indent=2, default=float))
         campaign_markdown(rep, out / "correlation_report.md")
         for m, own in zip(camp.members, rep["per_record"], strict=True):
-            sub = out / "records" / m.rec.path.stem
+            sub = out / "records" / Path(m.name).with_suffix("").as_posix().replace("/", "_")
             sub.mkdir(parents=True, exist_ok=True)
             write_markdown(own, sub / "correlation_report.md")
             if figures:

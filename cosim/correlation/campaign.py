@@ -100,6 +100,17 @@ def combine(estimates: list[np.ndarray], covs: list[np.ndarray]) -> tuple[np.nda
     return mean, np.linalg.pinv(w), (chi2 / dof if dof > 0 else 1.0)
 
 
+def record_names(paths: list[Path]) -> list[str]:
+    """How the records of a campaign are named in its report: each file's name, or, where two share it
+    (``day1/run.csv``, ``day2/run.csv``), as many of its parent folders as tell them apart."""
+    depth = 1
+    while True:
+        names = ["/".join(p.parts[-depth:]) for p in paths]
+        if len(set(names)) == len(names) or depth >= max(len(p.parts) for p in paths):
+            return names
+        depth += 1
+
+
 class Campaign:
     """Several records of one hardware against one model scenario, correlated jointly (module docstring)."""
 
@@ -107,22 +118,23 @@ class Campaign:
                  settings: Settings | None = None):
         if len(records) < 2:
             raise InputError("a test campaign needs at least two records (one record: a correlation of its own)")
-        names = [r.path.name for r in records]
-        dup = sorted({n for n in names if names.count(n) > 1})
-        if dup:
-            raise InputError(f"record {dup[0]!r} is given twice: a campaign's records are told apart by their names",
-                             file=str(records[0].path))
+        paths = [r.path.resolve() for r in records]
+        dup = next((r.path for r, p in zip(records, paths, strict=True) if paths.count(p) > 1), None)
+        if dup is not None:
+            raise InputError("the record is given twice", file=str(dup))
         self.s = settings or Settings()
         self.members = [Correlator(r, scenario_path, fmu_dir, self.s) for r in records]
+        for m, name in zip(self.members, record_names([r.path for r in records]), strict=True):
+            m.name = name
         first = self.members[0]
         for m in self.members[1:]:
             if m.scenario_path.resolve() != first.scenario_path.resolve():
                 raise InputError(f"its model is {m.scenario_path.name} (configuration {m.op.configuration!r}), that of "
-                                 f"{first.rec.path.name} is {first.scenario_path.name} ({first.op.configuration!r}): a "
+                                 f"{first.name} is {first.scenario_path.name} ({first.op.configuration!r}): a "
                                  "campaign is one hardware and one model scenario (pass --scenario)",
                                  file=str(m.rec.path))
             if m.primary != first.primary:
-                raise InputError(f"its primary channel is {m.primary!r}, that of {first.rec.path.name} "
+                raise InputError(f"its primary channel is {m.primary!r}, that of {first.name} "
                                  f"{first.primary!r}",
                                  file=str(m.rec.path))
             m.runner.share_executor(first.runner)
@@ -141,7 +153,7 @@ class Campaign:
     def _forward(self, m: Correlator):
         def echo(line: str) -> None:
             if self.echo is not None:
-                self.echo(f"{m.rec.path.stem}: {line}")
+                self.echo(f"{m.name}: {line}")
         return echo
 
     @property
@@ -336,7 +348,7 @@ class Campaign:
             dth = theta - f.data["theta0"]
             m0l = m.model_lines(c, line_sets[i])
             pred.append(m.objective(c, line_sets[i], model_lines=np.abs(m0l + f.data["jl"] @ dth)))
-        per_record = {self.members[i].rec.path.name: fits[i].values for i in used}
+        per_record = {self.members[i].name: fits[i].values for i in used}
         fit = Fit({**cur[0].params, **p_eff}, values, len(theta), np.concatenate(pred), std,
                   sum(fits[i].dof for i in used), min(self.members[i].transfer_eps for i in used),
                   {"per_record": per_record, "birge_ratio": ratio})
@@ -373,7 +385,7 @@ class Campaign:
                 std[n] = sd
         params = {**cur[0].params, **props[used[0]].fixed, **{f"{unit}.{n}": v for n, v in values.items()}}
         pred = [fits[i].predicted if fits[i] is not None else r_cur[i] for i in range(len(self.members))]
-        data = {"per_record": {self.members[i].rec.path.name: fits[i].values for i in used},
+        data = {"per_record": {self.members[i].name: fits[i].values for i in used},
                 "birge_ratio": max(ratios) if ratios else 1.0,
                 **{k: v for k, v in f0.data.items() if k == "frequencies"}}
         if logs:
@@ -389,7 +401,7 @@ class Campaign:
         for m in self.members:
             r = falsify.out_of_bounds(eff.bounds(m), fit.values)
             if r is not None:
-                reason = f"{m.rec.path.name}: {r}"
+                reason = f"{m.name}: {r}"
                 break
         dbic = math.nan
         if reason is None:
@@ -411,7 +423,7 @@ class Campaign:
                                              float(np.mean([helds[i] for i in shown])), self.s.held_out_ratio)
             worse = next((i for i in shown if fracs[i] <= 0 or helds[i] <= 0), None)
             if reason is None and worse is not None:
-                reason = (f"{self.members[worse].rec.path.name}: it does not reduce this record's residual at its "
+                reason = (f"{self.members[worse].name}: it does not reduce this record's residual at its "
                           f"lines ({100 * fracs[worse]:.0f} % in the fit window, {100 * helds[worse]:.0f} % held out)")
         for i, m in enumerate(self.members):
             if reason is not None:
@@ -425,12 +437,12 @@ class Campaign:
                     r = eff.check(m, p, cand.fits[i], c, ev)
             r = r or falsify.whole_record_reason(m, c, ev, eff.nrmse_test)
             if r is not None:
-                reason = f"{m.rec.path.name}: {r}"
+                reason = f"{m.name}: {r}"
         per = "; ".join(f"{k}: {_short(v)}" for k, v in fit.data.get("per_record", {}).items())
         if reason is not None:
             entry = {"label": eff.label(), "name": eff.name, "values": fit.values, "reason": reason,
                      "per_record": fit.data.get("per_record", {})}
-            self.rejected.append({**entry, "signature_hz": {m.rec.path.name: [float(x) for x in p.signature]
+            self.rejected.append({**entry, "signature_hz": {m.name: [float(x) for x in p.signature]
                                                            for m, p in zip(self.members, cand.props, strict=True)
                                                            if p is not None}})
             for m, p in zip(self.members, cand.props, strict=True):

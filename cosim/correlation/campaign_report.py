@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 def build_campaign(camp: Campaign) -> dict:
     """The campaign's report (module docstring)."""
     per = [build(m) for m in camp.members]
-    names = [m.rec.path.name for m in camp.members]
+    names = [m.name for m in camp.members]
     by_label = {a.proposal.effect.label(): a for a in camp.accepted}
     effects = []
     for e in per[0]["effects_added"]:
@@ -45,7 +45,7 @@ def build_campaign(camp: Campaign) -> dict:
         u.pop("evidence_hz", None)
         updates.append(u)
     pairs = [{"record": r["record"], "before": r["error_before"], "after": r["error_after"]} for r in per]
-    missed = campaign_lines([{"record": m.rec.path.name, "residual_lines": m.residual_lines(m.final, part="full"),
+    missed = campaign_lines([{"record": m.name, "residual_lines": m.residual_lines(m.final, part="full"),
                               "f_e_hz": m.drive.f_e, "line_tolerance_hz": m.s.line_tol_bins * m.win["full"].bin_hz}
                              for m in camp.members])
     return {
@@ -60,7 +60,7 @@ def build_campaign(camp: Campaign) -> dict:
         "missed_lines": missed,
         "fixed_tones": [x for x in missed if x["kind"] == "fixed"],
         "rejected": camp.rejected,
-        "notes": list(dict.fromkeys(f"{m.rec.path.name}: {n}" for m in camp.members for n in m.notes)),
+        "notes": list(dict.fromkeys(f"{m.name}: {n}" for m in camp.members for n in m.notes)),
         "log": camp.log,
         "model_runs": camp.runs,
         "simulated_s": sum(m.runner.simulated_s for m in camp.members),

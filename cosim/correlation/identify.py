@@ -383,7 +383,7 @@ class HardwareIdentification:
             if reason is None:
                 r = falsify.whole_record_reason(ctx, cur, ev, nrmse_test=True, band_test=False) or \
                     falsify.band_error_reason(ctx, cur, ev)
-                reason = None if r is None else (f"{ctx.rec.path.name}: {r}" if many else r)
+                reason = None if r is None else (f"{ctx.name}: {r}" if many else r)
         label = ", ".join(f"{k} = {v:.4g}" for k, v in {**values, **eff_values}.items())
         if reason is not None:
             for ctx in ctxs:

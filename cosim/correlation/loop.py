@@ -170,6 +170,7 @@ class Correlator:
             use_fmu_dir(sc, Path(fmu_dir))
         self.scenario = sc
         self.roles = unit_roles(sc)
+        self.name = record.path.name  # in a campaign's report (unique among its records: Campaign)
         chans = record.load_channels()
         if not chans:
             raise InputError(f"the record has no interface-load channel to compare with the model (a column "
