@@ -58,6 +58,9 @@ def test_campaign_tells_a_fixed_tone_from_an_order():
     # two records at the same drive frequency cannot tell a fixed tone from an order
     same = campaign_lines([_rec("a.csv", 12.5, [73.3]), _rec("c.csv", 12.5, [73.2])])
     assert [m["kind"] for m in same] == ["undetermined (same electrical frequency)"]
+    # a common multiple of both drive frequencies (22 x 8.75 = 14 x 13.75 = 192.5 Hz) is an order in each
+    common = campaign_lines([_rec("a.csv", 8.75, [192.5]), _rec("b.csv", 13.75, [192.45])])
+    assert [m["kind"] for m in common] == ["undetermined (a drive order in every record)"]
 
 
 @pytest.mark.slow

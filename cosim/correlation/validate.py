@@ -109,7 +109,10 @@ def campaign_lines(per: list[dict]) -> list[dict]:
             if abs(other["freq_hz"] - ln["freq_hz"] * ratio) <= tol and all(k != j for k, _, _ in order):
                 order.append((j, b, other))
         if len(fixed) > 1 and _speeds(per, fixed) > 1 and len(fixed) >= len(order):
-            kind, group = "fixed", fixed
+            # at a common multiple of every record's f_e (192.5 Hz = 22 x 8.75 = 14 x 13.75) the line is a
+            # drive order in each record too: it cannot be told from one the model lacks at both orders
+            kind, group = ("undetermined (a drive order in every record)" if all(
+                _on_order(per[k], x["freq_hz"]) for k, _, x in fixed) else "fixed"), fixed
         elif len(order) > 1 and _speeds(per, order) > 1:
             kind, group = "order", order
         elif len(fixed) > 1:
@@ -123,6 +126,12 @@ def campaign_lines(per: list[dict]) -> list[dict]:
                     "records": [per[k]["record"] for k, _, _ in group],
                     "amplitude": [float(x["amplitude"]) for _, _, x in group]})
     return out
+
+
+def _on_order(ev: dict, f: float) -> bool:
+    """``f`` (Hz) is an integer multiple of the record's electrical frequency, within its line tolerance."""
+    n = round(f / ev["f_e_hz"])
+    return n >= 1 and abs(f - n * ev["f_e_hz"]) <= ev["line_tolerance_hz"]
 
 
 def _speeds(per: list[dict], group: list[tuple]) -> int:
