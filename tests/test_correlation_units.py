@@ -283,3 +283,18 @@ def test_an_effect_whose_line_sits_on_the_output_body_resonance_is_marked_and_sa
     assert "near_resonance" not in off and "near_resonance" not in edge
     assert len(notes) == 1 and notes[0].startswith("phase_current_offset: its line at 17.5 Hz") and "18 Hz" in notes[0]
     assert resonance_cautions([on], None) == []
+
+
+def test_an_effect_must_explain_half_of_its_residual_on_the_held_out_part_too():
+    """A mount fitted on a clean record of other friction and control laws explained 52 % of its residual
+    in the fit window and 35 % held out (a ratio of 0.67, which carries): it is not the explanation of
+    what it leaves there either."""
+    from cosim.correlation.falsify import MIN_EXPLAINED, held_out_reason
+
+    assert held_out_reason(0.52, 0.35, 0.5) is not None and "35 % of its own residual on the held-out" in \
+        held_out_reason(0.52, 0.35, 0.5)
+    assert held_out_reason(0.64, 0.64, 0.5) is None
+    assert held_out_reason(1.0, 0.45, 0.5) is not None  # does not carry
+    assert "does not carry" in held_out_reason(1.0, 0.45, 0.5)
+    assert held_out_reason(0.6, MIN_EXPLAINED, 0.5) is None
+    assert "fit window" in held_out_reason(0.4, 0.9, 0.5)

@@ -28,7 +28,7 @@ if TYPE_CHECKING:
     from cosim.correlation.residual import Evaluation
 
 ON_BOUND = 0.005         # a value within this share of its range from a bound is on the bound
-MIN_EXPLAINED = 0.5      # share of its own residual (fit window) an effect must explain
+MIN_EXPLAINED = 0.5      # share of its own residual an effect must explain (fit window and held out)
 MIN_SEGMENT_S = 2.0     # s: shorter segments cannot separate the lines of a round
 LSD_TOLERANCE_DB = 0.25  # dB: whole-record log-spectral distance may not rise by more
 NRMSE_TOLERANCE = 0.02  # relative rise of the whole-record NRMSE allowed
@@ -79,6 +79,9 @@ def held_out_reason(fit_frac: float, held_frac: float, ratio: float) -> str | No
     if held_frac < ratio * fit_frac:
         return (f"it explains {100 * held_frac:.0f} % of its residual on the held-out part against "
                 f"{100 * fit_frac:.0f} % in the fit window: it does not carry")
+    if held_frac < MIN_EXPLAINED:  # nor is one that leaves most of it on the part it was not fitted on
+        return (f"it explains {100 * held_frac:.0f} % of its own residual on the held-out part (< "
+                f"{100 * MIN_EXPLAINED:.0f} %): not the explanation of those lines")
     return None
 
 
