@@ -298,3 +298,20 @@ def test_an_effect_must_explain_half_of_its_residual_on_the_held_out_part_too():
     assert "does not carry" in held_out_reason(1.0, 0.45, 0.5)
     assert held_out_reason(0.6, MIN_EXPLAINED, 0.5) is None
     assert "fit window" in held_out_reason(0.4, 0.9, 0.5)
+
+
+def test_an_unexplained_line_the_model_makes_too_is_not_called_a_facility_tone():
+    """In full-step voltage mode at 45/s a 10 kHz controller times its steps in 222 or 223 ticks: lines at
+    multiples of 5 Hz that are no order of f_e, which the model makes too (at 75 % of the record's)."""
+    from types import SimpleNamespace
+
+    from cosim.correlation.loop import Settings
+    from cosim.correlation.report import unexplained
+
+    lines = [{"freq_hz": 55.0, "amplitude": 4e-3, "model": 3e-3, "floor": 1e-5, "order": None},
+             {"freq_hz": 137.3, "amplitude": 2e-3, "model": 2e-6, "floor": 1e-5, "order": None}]
+    cor = SimpleNamespace(rejected=[], s=Settings(), win={"full": SimpleNamespace(bin_hz=0.2)}, tol_hz=0.3,
+                          residual_lines=lambda ev, part: lines, floor_excess_band=lambda ev, part: None)
+    drive_line, tone = unexplained(cor, None)
+    assert "the model has this line too (75 % of the record's amplitude)" in drive_line["note"]
+    assert "facility or structural tone" in tone["note"] and drive_line["kind"] == tone["kind"] == "fixed"

@@ -89,6 +89,10 @@ def unexplained(cor: Correlator, after: Evaluation) -> list[dict]:
         why = next((v for f, v in rejected.items() if abs(f - r["freq_hz"]) <= max(tol, cor.tol_hz)), None)
         if why is not None:
             note = f"{why['label']} was fitted to it and rejected: {why['reason']}"
+        elif kind == "fixed" and r["model"] > 10 * r["floor"]:  # the model makes it too: of the drive
+            note = (f"not an order of the electrical frequency, but the model has this line too "
+                    f"({100 * r['model'] / r['amplitude']:.0f} % of the record's amplitude): a line of the drive "
+                    f"(its step timing or control) that the model sizes differently, not a facility tone")
         elif kind == "fixed":
             note = "not a drive order: no candidate effect explains it (a facility or structural tone?)"
         else:
