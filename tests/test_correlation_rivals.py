@@ -68,7 +68,7 @@ def test_a_rival_already_rejected_or_not_passing_is_none():
 def test_within_the_threshold_neither_is_kept_and_both_are_rejected_with_the_reason():
     ctx = _ctx()
     first, second = _option(*K2, -123.8), _option(*OFFSET, -119.7)
-    kept = rivals.settle_tie(ctx, 1, _accepted(first, -150.0), _accepted(second, -146.0), second[1])
+    kept = rivals.settle_tie(ctx, 1, _accepted(first, -150.0), _accepted(second, -146.0))
     assert kept is None
     assert sorted(r["label"] for r in ctx.rejected) == sorted([K2[0], OFFSET[0]])
     assert all("cannot be told from" in r["reason"] and "[20.0, 60.0] Hz" in r["reason"] for r in ctx.rejected)
@@ -79,17 +79,17 @@ def test_a_rival_verified_better_by_the_threshold_is_kept_over_the_first():
     ctx = _ctx()
     first, second = _option(*K2, -123.8), _option(*OFFSET, -119.7)
     better = _accepted(second, -160.0)
-    assert rivals.settle_tie(ctx, 1, _accepted(first, -150.0), better, second[1]) is better
+    assert rivals.settle_tie(ctx, 1, _accepted(first, -150.0), better) is better
     assert [r["label"] for r in ctx.rejected] == [K2[0]] and "verified better" in ctx.rejected[0]["reason"]
     first_kept = _accepted(first, -170.0)
     ctx = _ctx()
-    assert rivals.settle_tie(ctx, 1, first_kept, _accepted(second, -160.0), second[1]) is first_kept
+    assert rivals.settle_tie(ctx, 1, first_kept, _accepted(second, -160.0)) is first_kept
 
 
 def test_a_rival_that_fails_its_tests_leaves_the_first_standing():
     ctx = _ctx()
     first = _accepted(_option(*OFFSET, -120.0), -150.0)
-    assert rivals.settle_tie(ctx, 1, first, None, _option(*K2, -118.0)[1]) is first
+    assert rivals.settle_tie(ctx, 1, first, None) is first
     assert ctx.rejected == [] and ctx.notes == []
 
 
@@ -99,7 +99,7 @@ K4 = ("torque_harmonic (K=4)", (3, 5))
 def test_a_third_candidate_on_the_lines_of_a_refused_pair_must_beat_the_pair_by_the_threshold():
     ctx = _ctx()
     first, second = _option(*K2, -123.8), _option(*OFFSET, -119.7)
-    assert rivals.settle_tie(ctx, 1, _accepted(first, -150.0), _accepted(second, -146.0), second[1]) is None
+    assert rivals.settle_tie(ctx, 1, _accepted(first, -150.0), _accepted(second, -146.0)) is None
     third = _option(*K4, -118.0)  # 3 f_e and 5 f_e: lines of the offset
     assert rivals.against_tied(ctx, 1, _accepted(third, -152.0)) is None
     assert ctx.rejected[-1]["label"] == K4[0] and "cannot be told from" in ctx.rejected[-1]["reason"]

@@ -256,6 +256,8 @@ SIDECAR_TYPES = {
     ("load", "dummy_inertia"): (lambda v: _is_number(v) and v > 0, "a positive number (kg m^2)"),
     ("facility", "torque_noise_floor"): (lambda v: _is_number(v) and v >= 0, "a number >= 0 (N.m rms)"),
 }
+
+
 def sidecar_warnings(rec: Record) -> list[str]:
     """One line per key of a known section of the record's sidecar that is not a key of the format
     but close to one (``dummy_inerta``): a misspelling, ignored like any unknown key, so the run uses

@@ -24,10 +24,11 @@ from cosim.analysis import json_out
 from cosim.analysis.drive_orders import DriveFrequencies
 from cosim.analysis.records import read_record
 from cosim.correlation.effects import BearingGeometry
-from cosim.correlation.loop import Correlator, Progress, Settings
+from cosim.correlation.loop import Correlator
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
 from cosim.correlation.outputs import plot_correlation, write_markdown, write_scenario
 from cosim.correlation.report import build, errors
+from cosim.correlation.settings import Progress, Settings
 from cosim.correlation.spectral import complex_lines, detection_threshold
 from cosim.model.scenario import on_step_grid
 

@@ -52,9 +52,10 @@ import cosim.correlation.falsify as falsify
 from cosim.analysis.records import Record
 from cosim.correlation.effects import Effect, Fit, LineEffect, Proposal
 from cosim.correlation.identify import HardwareIdentification, Identification
-from cosim.correlation.loop import Accepted, Correlator, Progress, Settings, _short, best_kept
+from cosim.correlation.loop import Accepted, Correlator, _short, best_kept
 from cosim.correlation.residual import Evaluation
 from cosim.correlation.runner import run_batch
+from cosim.correlation.settings import Progress, Settings
 from cosim.correlation.spectral import merge_lines
 from cosim.errors import InputError
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,88 +38,18 @@ import cosim.correlation.falsify as falsify
 import cosim.correlation.rivals as rivals
 from cosim.analysis.drive_orders import DriveFrequencies
 from cosim.analysis.records import LOAD_CHANNELS, Record, sidecar_warnings
-from cosim.correlation.effects import BearingGeometry, Effect, Fit, Proposal, catalogue
+from cosim.correlation.effects import Effect, Fit, Proposal, catalogue
 from cosim.correlation.fit import transfer_error
 from cosim.correlation.identify import HardwareIdentification, Identification
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
 from cosim.correlation.residual import Evaluation, Window
 from cosim.correlation.runner import ModelRunner
+from cosim.correlation.settings import Progress, Settings
 from cosim.correlation.spectral import align_delay, detection_threshold, floor_psd, merge_lines, resonance_frequency
 from cosim.errors import InputError
 from cosim.model.scenario import load_scenario, use_fmu_dir
 
 N_BROADBAND = 24  # log-spaced points of the line-free floor in the objective
-
-
-@dataclass
-class Settings:
-    """Settings of a correlation (``cosim correlate`` options).
-
-    Attributes
-    ----------
-    alpha : family-wise false-alarm probability of the line detection.
-    bic_threshold : BIC drop a candidate must give (6: strong evidence).
-    f_min, f_max : Hz, comparison band (capped at 0.4 fs: the facility's anti-alias filter).
-    fit_window : s of the record the fit uses (0: two thirds); at least a third is held out.
-    max_rounds : effects added at most.
-    workers : parallel model runs (local worker processes).
-    scheduler : ``tcp://HOST:PORT`` of a dask.distributed scheduler for the model runs (None: local).
-    held_out_ratio : share of its fit-window improvement a candidate must show on the held-out part.
-    min_phase_coherence : coherence across segments of a locked effect's residual lines.
-    bearing : wave-generator bearing geometry (orders a bearing ripple may take).
-    identify : identify the hardware's nominal parameters (:mod:`.identify`) before the effect search.
-    prefetch : with parallel workers, make runs whose parameters are known before the run they would wait
-        for beside it: the identification's sensitivity runs beside the baseline run, the joint refit's
-        beside a candidate's verification run (wasted if it is rejected); False: one after the other (the
-        loop's results are the same, bit for bit).
-    """
-
-    alpha: float = 0.01
-    bic_threshold: float = 6.0
-    f_min: float = 0.2
-    f_max: float = 500.0
-    fit_window: float = 8.0
-    max_rounds: int = 5
-    max_lines: int = 40
-    workers: int = 2
-    scheduler: str | None = None
-    line_tol_bins: float = 1.5
-    held_out_ratio: float = 0.5
-    min_phase_coherence: float = 0.8
-    max_verified: int = 6
-    bearing: BearingGeometry = field(default_factory=BearingGeometry)
-    identify: bool = True
-    prefetch: bool = True
-
-
-@dataclass(frozen=True)
-class Progress:
-    """A phase of the loop is done (what :attr:`Correlator.progress` is given).
-
-    Attributes
-    ----------
-    phase : ``"baseline"``, ``"identification"``, ``"transfer error"`` or ``"round N"``.
-    runs : model runs so far.
-    elapsed_s : s since the loop was set up.
-    best_dbic : most negative verified dBIC of a change kept so far (hardware identification or
-        effect), None while nothing was kept.
-    best_label : what gave ``best_dbic``.
-    detail : what the phase did, one line.
-    """
-
-    phase: str
-    runs: int
-    elapsed_s: float
-    best_dbic: float | None
-    best_label: str | None
-    detail: str
-
-    def line(self) -> str:
-        """``correlate: round 2 done, 37 model runs, 51 s; best dBIC so far -45.1 (label): detail``."""
-        best = (f"best dBIC so far {self.best_dbic:+.1f} ({self.best_label})" if self.best_dbic is not None
-                else "nothing kept yet")
-        return (f"correlate: {self.phase} done, {self.runs} model runs, {self.elapsed_s:.0f} s; {best}"
-                + (f": {self.detail}" if self.detail else ""))
 
 
 @dataclass
@@ -496,7 +426,7 @@ class Correlator:
                 if rival is not None:  # a candidate as good on the same lines: verified too, then decided
                     _, rprop, rfit = rival
                     accepted = rivals.settle_tie(self, rnd, accepted, self._verify(rnd, rprop, rfit, cur, lines,
-                                                                                    r_cur, k_total), rprop)
+                                                                                    r_cur, k_total))
                 if accepted is not None:
                     break
             best_pred = f"best predicted dBIC {options[0][0]:+.1f} ({options[0][1].effect.label()})" if options \

@@ -37,13 +37,21 @@ def rival(ctx: Correlator, options: list[tuple[float, Proposal, Fit]], i: int
         d, p, _ = option
         if d > -thr or d - d0 >= thr:
             break
-        if _shares(ctx, p0.signature, p.signature) and not ctx.was_rejected(p.effect.label()):
+        if _shared(ctx, p0.signature, p.signature) and not ctx.was_rejected(p.effect.label()):
             return option
     return None
 
 
-def _shares(ctx: Correlator, sig_a, sig_b) -> bool:
-    return any(abs(a - b) <= ctx.tol_hz for a in sig_a for b in sig_b)
+def _shared(ctx: Correlator, sig_a, sig_b) -> list[float]:
+    """Hz: the lines of ``sig_a`` that ``sig_b`` has too (within the line tolerance)."""
+    return sorted({round(float(a), 3) for a in sig_a if any(abs(a - b) <= ctx.tol_hz for b in sig_b)})
+
+
+def _reject(ctx: Correlator, acc: Accepted, reason: str) -> None:
+    """Record a verified candidate as rejected (report ``rejected``; not proposed again)."""
+    ctx.rejected.append({"label": acc.proposal.effect.label(), "name": acc.proposal.effect.name,
+                         "values": acc.fit.values, "reason": reason,
+                         "signature_hz": [float(x) for x in acc.proposal.signature]})
 
 
 def against_tied(ctx: Correlator, rnd: int, verified: tuple[Accepted, Evaluation] | None
@@ -56,13 +64,11 @@ def against_tied(ctx: Correlator, rnd: int, verified: tuple[Accepted, Evaluation
     a = verified[0]
     thr = ctx.s.bic_threshold
     for t in ctx.tied:
-        if t["round"] == rnd and _shares(ctx, a.proposal.signature, t["signature_hz"]) and \
+        if t["round"] == rnd and _shared(ctx, a.proposal.signature, t["signature_hz"]) and \
                 a.delta_bic > t["delta_bic"] - thr:
             label = a.proposal.effect.label()
-            ctx.rejected.append({"label": label, "name": a.proposal.effect.name, "values": a.fit.values,
-                                 "signature_hz": [float(x) for x in a.proposal.signature],
-                                 "reason": f"cannot be told from {t['label']} on this record (verified dBIC "
-                                           f"{a.delta_bic:+.1f} against {t['delta_bic']:+.1f}, within {thr:g})"})
+            _reject(ctx, a, f"cannot be told from {t['label']} on this record (verified dBIC {a.delta_bic:+.1f} "
+                            f"against {t['delta_bic']:+.1f}, within {thr:g})")
             ctx.say(f"round {rnd}: {label} not kept: it explains lines of {t['label']}, which it cannot be "
                     f"told from (verified dBIC {a.delta_bic:+.1f} against {t['delta_bic']:+.1f})")
             return None
@@ -70,8 +76,7 @@ def against_tied(ctx: Correlator, rnd: int, verified: tuple[Accepted, Evaluation
 
 
 def settle_tie(ctx: Correlator, rnd: int, first: tuple[Accepted, Evaluation],
-               second: tuple[Accepted, Evaluation] | None, second_prop: Proposal
-               ) -> tuple[Accepted, Evaluation] | None:
+               second: tuple[Accepted, Evaluation] | None) -> tuple[Accepted, Evaluation] | None:
     """Decide between a verified candidate ``first`` (``(Accepted, Evaluation)``) and its rival, verified
     too (``second``; None: the rival failed a test and ``first`` stands).  The one whose verified dBIC
     is better by at least ``bic_threshold`` (strong evidence, as for adding it) is kept; within it, the
@@ -87,20 +92,15 @@ def settle_tie(ctx: Correlator, rnd: int, first: tuple[Accepted, Evaluation],
         k, d = keep[0], drop[0]
         ctx.say(f"round {rnd}: {k.proposal.effect.label()} kept over {d.proposal.effect.label()}, which "
                  f"explains the same lines (verified dBIC {k.delta_bic:+.1f} against {d.delta_bic:+.1f})")
-        ctx.rejected.append({"label": d.proposal.effect.label(), "name": d.proposal.effect.name,
-                              "values": d.fit.values, "signature_hz": [float(x) for x in d.proposal.signature],
-                              "reason": f"explains the same lines as {k.proposal.effect.label()}, which "
-                                        f"verified better (dBIC {d.delta_bic:+.1f} against {k.delta_bic:+.1f})"})
+        _reject(ctx, d, f"explains the same lines as {k.proposal.effect.label()}, which verified better "
+                        f"(dBIC {d.delta_bic:+.1f} against {k.delta_bic:+.1f})")
         return keep
-    shared = sorted({round(float(x), 3) for x in a.proposal.signature
-                     if any(abs(x - y) <= ctx.tol_hz for y in second_prop.signature)})
+    shared = _shared(ctx, a.proposal.signature, b.proposal.signature)
     why = (f"cannot be told from {{other}} on this record: both explain the lines at {shared} Hz (verified "
            f"dBIC {a.delta_bic:+.1f} and {b.delta_bic:+.1f}, within {thr:g}); a record at another operating "
            f"point can (a joint correlation of several records)")
     for acc, other in ((a, lb), (b, la)):
-        ctx.rejected.append({"label": acc.proposal.effect.label(), "name": acc.proposal.effect.name,
-                              "values": acc.fit.values, "reason": why.format(other=other),
-                              "signature_hz": [float(x) for x in acc.proposal.signature]})
+        _reject(ctx, acc, why.format(other=other))
         ctx.tied.append({"round": rnd, "label": acc.proposal.effect.label(), "delta_bic": acc.delta_bic,
                          "signature_hz": list(acc.proposal.signature)})
     ctx.note(f"{la} and {lb} explain the lines at {shared} Hz equally well on this record (verified dBIC "
