@@ -12,7 +12,7 @@ import pytest
 
 from cosim.correlation import criteria, falsify
 from cosim.correlation.effects import BearingGeometry, TorqueHarmonic, catalogue, harmonic_orders
-from cosim.correlation.fit import complex_lstsq, interval, polar_std, transfer_error
+from cosim.correlation.fit import complex_lstsq, interval, polar_std, serial_inflation, transfer_error
 from cosim.correlation.spectral import complex_lines, detection_threshold, phase_coherence
 
 
@@ -48,6 +48,40 @@ def test_complex_lstsq_intervals_cover_the_truth():
         hits += iv[0] <= theta[0] <= iv[1]
     sigma = math.sqrt(0.95 * 0.05 / n)
     assert abs(hits / n - 0.95) < 3 * sigma + 0.01
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.7])
+def test_serial_inflation_restores_coverage_of_a_fit_to_correlated_residuals(rho):
+    """A straight line fitted over 46 points (a mount's lines) whose errors are AR(1) with ``rho``.
+    The plain ``s^2 (A^T A)^-1`` interval of the slope covers ~60 % at rho = 0.7; inflated by
+    ``serial_inflation`` with its effective degrees of freedom it covers ~88 % (the sample rho of 46
+    points is biased low, Kendall 1954), and white errors stay at 95 %."""
+    from scipy import signal
+
+    rng = np.random.default_rng(11)
+    n, trials = 46, 800
+    x = np.linspace(0.0, 1.0, n)
+    a = np.column_stack([np.ones(n), x])
+    plain = inflated = 0
+    for _ in range(trials):
+        e = signal.lfilter([math.sqrt(1 - rho ** 2)], [1.0, -rho], rng.normal(size=n + 50))[50:]
+        y = 0.3 + 0.5 * x + 0.1 * e
+        theta, *_ = np.linalg.lstsq(a, y, rcond=None)
+        r = y - a @ theta
+        s = math.sqrt(float(np.sum(r ** 2)) / (n - 2) * np.linalg.inv(a.T @ a)[1, 1])
+        lo, hi = interval(theta[1], s, n - 2)
+        plain += lo <= 0.5 <= hi
+        f = serial_inflation(r)
+        lo, hi = interval(theta[1], s * math.sqrt(f), max(int(n / f) - 2, 1))
+        inflated += lo <= 0.5 <= hi
+    sigma = math.sqrt(0.95 * 0.05 / trials)
+    if rho == 0.0:
+        assert abs(inflated / trials - 0.95) < 3 * sigma + 0.01
+    else:
+        assert plain / trials < 0.7
+        assert 0.95 - 0.07 - 3 * sigma < inflated / trials < 0.95 + 3 * sigma
+    assert serial_inflation(np.array([1.0, -1.0] * 20)) == 1.0  # anticorrelated: never narrower
+    assert serial_inflation(np.ones(2)) == 1.0
 
 
 @pytest.mark.parametrize("eps", [0.05, 0.3, 0.6])

@@ -18,6 +18,7 @@ import numpy as np
 from scipy import optimize
 
 from cosim.correlation.effects import Effect, Fit, Proposal
+from cosim.correlation.fit import serial_inflation
 
 # relative finite-difference steps (log scale) of the floor-correction sensitivity runs
 LOG_STEPS = {"stiffness": math.log(1.05), "structural_damping": math.log(1.25)}
@@ -95,6 +96,10 @@ class MountResonance(Effect):
             cov = (2 * sol.cost / dof) * np.linalg.inv(sol.jac.T @ sol.jac)
         except np.linalg.LinAlgError:
             cov = np.full((3, 3), np.inf)
+        # the lines' misfit is the model's own form error, smooth over frequency: widen the covariance
+        # and cut the degrees of freedom by the residuals' serial correlation (fit.serial_inflation)
+        infl = serial_inflation(sol.fun[:len(fr)], sol.fun[len(fr):])
+        cov, dof = cov * infl, max(int(2 * len(fr) / infl) - 3, 1)
         fp, pm = ctx.model_floor_psd(cur)
         pred = ctx.objective(cur, lines, model_lines=np.abs(mc * mount_response(lines, fn, zeta)),
                              model_floor=pm * np.abs(mount_response(fp, fn, zeta)) ** 2)
@@ -172,6 +177,9 @@ class FloorCorrection(Effect):
             cov = s2 * np.linalg.inv(jac.T @ jac)
         except np.linalg.LinAlgError:
             cov = np.full((2, 2), np.inf)
+        # a floor's misfit is smooth over frequency, as the mount's is (fit.serial_inflation)
+        infl = serial_inflation(pred[:len(lines)], pred[len(lines):])  # lines, then floor points
+        cov, dof = cov * infl, max(int(len(r0) / infl) - 2, 1)
         values = {p: cur_v[p] * math.exp(x) for p, x in zip(LOG_STEPS, sol.x, strict=True)}
         logs = {p: math.sqrt(max(cov[i, i], 0.0)) for i, p in enumerate(LOG_STEPS)}
         std = {p: values[p] * logs[p] for p in LOG_STEPS}

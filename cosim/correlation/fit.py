@@ -103,6 +103,51 @@ def interval(value: float, std: float, dof: int, rel_model: float = 0.0, log: bo
     return [float(value - away), float(value + toward)]
 
 
+def serial_inflation(*residuals: np.ndarray, rho_max: float = 0.9) -> float:
+    """Variance inflation of a fit whose residuals are correlated from one frequency to the next.
+
+    A smooth model fitted over frequency to a record whose model-form error is itself smooth (an
+    uncorrected resonance elsewhere, a transfer error that drifts with frequency) leaves residuals
+    that run in long same-signed stretches: they are not the independent scatter that
+    ``s^2 (J^T J)^-1`` assumes, and that covariance is too small.  With a lag-one autocorrelation
+    ``rho`` of the residuals (ordered by frequency), an AR(1) error and a regressor smooth over the
+    same points inflate the variance of the estimate by ``(1 + rho) / (1 - rho)``, the ratio of the
+    number of points to their effective number (Bretherton et al. 1999, J. Climate 12, eq. 31;
+    the conservative limit of a regressor whose own autocorrelation is 1).  The sample ``rho`` of
+    ``n`` mean-removed residuals is biased low by about ``(1 + 3 rho) / n`` (Kendall 1954,
+    Biometrika 41), which leaves 46 points at ``rho = 0.7`` covering at 88 % rather than 95 %
+    (tests/test_correlation_units.py).  It is not added back: on the 23 lines of a mount fit it
+    would raise ``rho`` from 0.74 to 0.88 and leave fewer effective points than parameters, so
+    that the Student quantile, not the data, would set the interval.
+
+    Parameters
+    ----------
+    *residuals : one or more residual vectors, each ordered by frequency (for example the
+        log-amplitude and the phase parts of one complex fit); their autocorrelations are averaged.
+    rho_max : upper clip of ``rho`` (a factor of 19 at 0.9): beyond it a residual is a missing
+        model term, not an error to average over.
+
+    Returns
+    -------
+    float
+        The factor (>= 1) on the covariance; divide the number of points by it for the effective
+        degrees of freedom.
+    """
+    rhos = []
+    for r in residuals:
+        e = np.asarray(r, dtype=float)
+        if len(e) < 3:
+            continue
+        e = e - e.mean()
+        ss = float(np.sum(e * e))
+        if ss > 0.0:
+            rhos.append(float(np.sum(e[1:] * e[:-1])) / ss)
+    if not rhos:
+        return 1.0
+    rho = min(max(float(np.mean(rhos)), 0.0), rho_max)
+    return (1.0 + rho) / (1.0 - rho)
+
+
 def polar_std(c: float, s: float, cov2: np.ndarray) -> tuple[float, float]:
     """Standard deviations of amplitude ``hypot(c, s)`` and phase ``atan2(s, c)`` from the 2x2
     covariance of the Cartesian pair (first-order propagation)."""
