@@ -128,6 +128,32 @@ def test_phase_coherence_tells_a_locked_line_from_a_drifting_tone():
         assert (coh > 0.99) if expect_locked else (coh < 0.8), coh
 
 
+def test_phase_lock_segments_resolve_low_lines():
+    """A kinematic error twice per wave-generator revolution at 100 full steps/s: a locked 1 Hz line
+    (signature 1 and 2 Hz, the second empty) in a 10 s record.  In four 2.5 s segments the 2 Hz
+    line is 2.5 bins from the 1 Hz one, inside the flat-top's main lobe: its phasor is the 1 Hz line's
+    leakage, turning by pi from segment to segment, and the coherence falls to 0.71 (benchmark record
+    41 was rejected so).  ``segment_length`` asks for 4.6 bins between lines: two 5 s segments, where the
+    locked line is coherent and tones 0.05 and 0.1 Hz off (a quarter and a half turn per segment) are not."""
+    from cosim.correlation.falsify import segment_length
+
+    fs, duration, sig = 1000.0, 10.0, [1.0, 2.0]
+    t = np.arange(int(duration * fs)) / fs
+
+    def coherence(x, k):
+        seg = len(x) // k
+        return phase_coherence([complex_lines(x[j * seg:(j + 1) * seg], fs, sig, j * seg / fs) for j in range(k)])
+
+    k = int(duration / segment_length(sig))
+    assert segment_length(sig) == pytest.approx(4.6) and k == 2
+    locked = 3e-3 * np.cos(2 * np.pi * 1.0 * t - 2.6)
+    assert coherence(locked, 4) < 0.8  # the old four segments: a locked line looks like a tone
+    assert coherence(locked, k) > 0.99
+    for off in (0.05, 0.1, -0.05):
+        assert coherence(3e-3 * np.cos(2 * np.pi * (1.0 + off) * t - 2.6), k) < 0.8
+    assert segment_length([12.5, 25.0]) == 2.0  # lines far apart: the 2 s floor of MIN_SEGMENT_S
+
+
 def test_detection_threshold_false_alarm_rate():
     # Rayleigh bins over their median: exceed x with probability exp(-ln2 x^2)
     rng = np.random.default_rng(5)
@@ -218,6 +244,35 @@ def test_identification_is_robust_to_a_line_an_effect_moves():
     lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
     f = fit_subset(jac, r0, dcol, (0, 1, 2), lo, hi)
     assert np.all(np.abs(f.x - truth) < 3 * np.sqrt(np.diag(f.cov)))
+
+
+def test_jackknife_leaves_an_effect_seen_on_one_line_to_its_statistical_variance():
+    """An effect whose evidence is one line of the joint refit (a kinematic error's 1 Hz line beside
+    the drive's lines): the replicate without that line cannot estimate it, and its arbitrary value
+    made the coordinates' jackknife variance 1e9 times their statistical one here (benchmark record
+    41: a phase interval of +-3400 rad).  That replicate is left out of the effect's coordinates: their
+    jackknife variance stays within a few statistical variances, and the hardware's is unchanged."""
+    from cosim.correlation.subset_fit import fit_subset, jackknife_var
+
+    rng = np.random.default_rng(12)
+    freqs, jac, dcol, noise = _linear_transfer(rng, n_lines=6)
+    n = len(freqs)
+    extra = np.zeros((2 * n, 2))
+    extra[0, 0], extra[n, 1] = 5e4, 5e4  # the effect's Cartesian pair moves line 0 only
+    truth, e_true = np.array([0.1, -0.05, 0.0]), np.array([2e-4, -1e-4])
+    r0 = -(jac @ truth + extra @ e_true) + rng.normal(0, noise, 2 * n)
+    lo, hi = np.full(3, math.log(0.7)), np.full(3, math.log(1.3))
+    sub = (0, 1)
+    f = fit_subset(jac, r0, dcol, sub, lo, hi, extra, "linear")
+    jk = jackknife_var(jac, r0, dcol, sub, lo, hi, extra, "linear")
+    stat = np.diag(f.cov)
+    assert np.all(jk[2:] <= 10 * stat[2:4]), (jk[2:], stat[2:4])
+    # the hardware's coordinates are seen on every line: every replicate counts, as before
+    fits = [fit_subset(jac[np.tile(np.arange(n) != i, 2)], r0[np.tile(np.arange(n) != i, 2)],
+                       dcol[np.tile(np.arange(n) != i, 2)], sub, lo, hi, extra[np.tile(np.arange(n) != i, 2)],
+                       "linear").x for i in range(n)]
+    t = np.asarray(fits)
+    assert jk[:2] == pytest.approx((n - 1) / n * np.sum((t - t.mean(axis=0)) ** 2, axis=0), rel=1e-9)
 
 
 def test_line_delay_is_found_past_a_phase_wrap():

@@ -118,8 +118,12 @@ class Fit:
             rel = 0.0 if n in self.data.get("frequencies", ()) else self.rel_model
             if n in self.data.get("log", {}):
                 out[n] = interval(v, self.data["log"][n], self.dof, rel, log=True)
+            elif n.endswith("_phase"):
+                # a phase is on a circle: an interval wider than the whole circle says only "undetermined"
+                lo, hi = interval(v, float(s), self.dof, 0.0)
+                out[n] = [max(lo, v - math.pi), min(hi, v + math.pi)]
             else:
-                out[n] = interval(v, float(s), self.dof, 0.0 if n.endswith("_phase") else rel)
+                out[n] = interval(v, float(s), self.dof, rel)
         return out
 
 

@@ -30,6 +30,10 @@ if TYPE_CHECKING:
 ON_BOUND = 0.005         # a value within this share of its range from a bound is on the bound
 MIN_EXPLAINED = 0.5      # share of its own residual an effect must explain (fit window and held out)
 MIN_SEGMENT_S = 2.0     # s: shorter segments cannot separate the lines of a round
+# bins: half-width of the flat-top window's main lobe down to -60 dB (scipy.signal.windows.flattop):
+# a segment must hold this many bins between a signature line and its neighbour, or 0 Hz, for the
+# line's phase in the segment to be its own and not its neighbour's leakage
+FLATTOP_LOBE_BINS = 4.6
 LSD_TOLERANCE_DB = 0.25  # dB: whole-record log-spectral distance may not rise by more
 NRMSE_TOLERANCE = 0.02  # relative rise of the whole-record NRMSE allowed
 BAND_TOLERANCE_DB = 1.0  # dB: a band's |rms error| may not rise by more
@@ -88,11 +92,13 @@ def held_out_reason(fit_frac: float, held_frac: float, ratio: float) -> str | No
 def phase_lock_reason(ctx: Correlator, prop: Proposal, before: Evaluation, min_coherence: float) -> str | None:
     """Coherence of the residual (record - model before) at the signature lines across segments."""
     n = len(ctx.t_full)
-    k = min(4, int(n / ctx.fs / MIN_SEGMENT_S))
     sig = prop.signature
+    seg_s = segment_length(sig)
+    k = min(4, int(n / ctx.fs / seg_s))
     if k < 2 or not sig:
-        ctx.note(f"phase lock of {prop.effect.label()} not evaluated: record shorter than "
-                 f"{2 * MIN_SEGMENT_S:.0f} s")
+        ctx.note(f"phase lock of {prop.effect.label()} not evaluated: its lines {[round(f, 3) for f in sig]} Hz "
+                 f"need segments of {seg_s:.1f} s to be told from each other and from 0 Hz, and the record holds "
+                 f"fewer than two (it relies on the held-out test)")
         return None
     x, m = ctx.meas_full[ctx.primary], before.model[ctx.primary]
     seg = n // k
@@ -105,6 +111,22 @@ def phase_lock_reason(ctx: Correlator, prop: Proposal, before: Evaluation, min_c
         return (f"its residual lines are not phase-locked to the drive (coherence {coh:.2f} over {k} segments, "
                 f"< {min_coherence}): a tone that is not a drive order")
     return None
+
+
+def segment_length(signature: list[float]) -> float:
+    """s: the shortest segment in which every signature line's phase can be measured.
+
+    The flat-top window's main lobe spans ``FLATTOP_LOBE_BINS`` bins either side of a line, a bin
+    being ``1 / T`` for a segment of length T: two lines ``df`` apart, or a line at ``f`` and the
+    mean removed at 0 Hz, are apart when ``T >= FLATTOP_LOBE_BINS / df``.  Below that, a segment's
+    phase at one line is mostly its neighbour's leakage, and a drive-locked line's phase wanders
+    from segment to segment as a facility tone's would.  Never shorter than ``MIN_SEGMENT_S``.
+    """
+    f = sorted(x for x in signature if x > 0)
+    if not f:
+        return MIN_SEGMENT_S
+    gaps = [f[0]] + [b - a for a, b in zip(f, f[1:], strict=False) if b > a]
+    return max(MIN_SEGMENT_S, FLATTOP_LOBE_BINS / min(gaps))
 
 
 def whole_record_reason(ctx: Correlator, before: Evaluation, after: Evaluation, nrmse_test: bool = True,

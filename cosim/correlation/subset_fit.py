@@ -19,6 +19,7 @@ from scipy import optimize
 import cosim.correlation.criteria as criteria
 import cosim.correlation.falsify as falsify
 
+SOLE_LINE_SHARE = 0.99  # a line holding this share of a coordinate's information is its only evidence
 ROBUST_SCALE = 3.0   # soft_l1 scale of the weighted residuals: 3 expected errors (beyond it a line is an outlier)
 SUBSET_MARGIN = 2.0  # BIC a parameter must add to enter the subset
 
@@ -115,19 +116,33 @@ def jackknife_var(jac: np.ndarray, r0: np.ndarray, dcol: np.ndarray, subset: tup
     and a parameter is only as certain as the lines agree on it.  Rows ``i`` and ``i + n`` of the
     residual vector are line ``i``'s log-amplitude and phase; ``groups`` (a line index per row) says
     which rows are one line where the residuals of several records are stacked.
+
+    A replicate that leaves out the line carrying (nearly) all of a coordinate's information
+    (:data:`SOLE_LINE_SHARE` of its column's squared norm: an effect seen on one line of the
+    evidence) cannot estimate that coordinate: it is left out of that coordinate's sum, over the
+    ``m`` replicates that can, ``(m-1)/m sum``.  A coordinate fewer than two replicates estimate has
+    no disagreement to measure: 0 (its statistical variance stands).
     """
     if groups is None:
         groups = np.tile(np.arange(len(r0) // 2), 2)
     n = int(groups.max()) + 1 if len(groups) else 0
+    cols = np.column_stack([jac[:, list(subset)]] + ([] if extra is None else [extra]))
     if n < 3:
-        return np.full(len(subset) + (0 if extra is None else extra.shape[1]), np.inf)
-    fits = []
+        return np.full(cols.shape[1], np.inf)
+    total = np.maximum(np.sum(cols ** 2, axis=0), 1e-300)
+    fits, usable = [], []
     for i in range(n):
         keep = groups != i
         f = fit_subset(jac[keep], r0[keep], dcol[keep], subset, lo, hi, None if extra is None else extra[keep], loss)
         fits.append(np.concatenate([f.x, f.extra]))
-    t = np.asarray(fits)
-    return (n - 1) / n * np.sum((t - t.mean(axis=0)) ** 2, axis=0)
+        usable.append(np.sum(cols[keep] ** 2, axis=0) / total > 1.0 - SOLE_LINE_SHARE)
+    t, ok = np.asarray(fits), np.asarray(usable)
+    out = (n - 1) / n * np.sum((t - t.mean(axis=0)) ** 2, axis=0)
+    for j in np.flatnonzero(~ok.all(axis=0)):
+        tj = t[ok[:, j], j]
+        m = len(tj)
+        out[j] = (m - 1) / m * float(np.sum((tj - tj.mean()) ** 2)) if m >= 2 else 0.0
+    return out
 
 
 def marginal_cov(jac: np.ndarray, extra: np.ndarray, dcol: np.ndarray, r0: np.ndarray, prior: np.ndarray
