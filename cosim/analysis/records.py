@@ -237,6 +237,7 @@ def _is_number(v) -> bool:
 
 
 MODES = ("microstep", "fullstep_current", "fullstep_voltage")
+TEMPERATURE_RANGE_C = (-150.0, 250.0)  # degC: where the motor model's linear temperature laws hold
 # Sidecar values: key -> (check, what it must be).  Checked whenever the key is present.
 SIDECAR_TYPES = {
     ("test", "description"): (lambda v: isinstance(v, str), "a string"),
@@ -252,7 +253,11 @@ SIDECAR_TYPES = {
     ("operating_point", "peak_current"): (lambda v: _is_number(v) and v > 0, "a positive number (A)"),
     ("operating_point", "step_rate"): (lambda v: _is_number(v) and v > 0, "a positive number (full steps/s)"),
     ("operating_point", "direction"): (lambda v: v in (1, -1) and not isinstance(v, bool), "1 or -1"),
-    ("operating_point", "temperature"): (lambda v: _is_number(v) and v > -273.15, "a temperature in degC"),
+    # the motor's temperature laws are linear (copper resistance, SmCo magnet Km tempco): about -150..+250 degC;
+    # a space mechanism is qualified over about -40..+85 degC, and 293.15 is 20 degC in kelvin, not a test
+    ("operating_point", "temperature"): (
+        lambda v: _is_number(v) and TEMPERATURE_RANGE_C[0] <= v <= TEMPERATURE_RANGE_C[1],
+        "a temperature in degC within the motor model's range [-150, 250] (a value in kelvin?)"),
     ("load", "dummy_inertia"): (lambda v: _is_number(v) and v > 0, "a positive number (kg m^2)"),
     ("facility", "torque_noise_floor"): (lambda v: _is_number(v) and v >= 0, "a number >= 0 (N.m rms)"),
 }
