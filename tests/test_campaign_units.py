@@ -11,7 +11,7 @@ import pytest
 from conftest import ROOT
 
 from cosim.analysis.records import read_record
-from cosim.correlation.campaign import Campaign, combine
+from cosim.correlation.campaign import Campaign, Candidate, combine, contradiction
 from cosim.correlation.criteria import delta_bic, joint_delta_bic
 from cosim.errors import InputError
 
@@ -75,6 +75,39 @@ def _copy(tmp_path, stem: str, **sidecar):
                          for line in text.splitlines())
     (tmp_path / f"{stem}.toml").write_text(text + "\n")
     return read_record(csv, require_sidecar=True)
+
+
+def _candidate(shown, alone_gain):
+    """A phase-current offset as the campaign fits it on three records: record j's own fit removes
+    ``alone_gain[j]`` of its line residual (dB), on 20 objective points of 3 dB rms."""
+    from cosim.correlation.effects import Fit, PhaseCurrentOffset, Proposal
+
+    eff = PhaseCurrentOffset()
+    rng = np.random.default_rng(4)
+    props, fits, r_cur = [], [], []
+    for j, g in enumerate(alone_gain):
+        r0 = rng.normal(0, 3.0, 20)
+        r0[0] = 20.0  # the effect's line, 20 dB short in the model
+        pred = r0.copy()
+        pred[0] -= g
+        props.append(Proposal(eff, [5.0 * (j + 1), 15.0 * (j + 1)]))
+        fits.append(Fit({}, {"offset_coil1": 0.01 * g / 20.0, "offset_coil2": 0.0}, 2, pred))
+        r_cur.append(r0)
+    joint = Fit({}, {"offset_coil1": 0.005, "offset_coil2": 0.0}, 2, np.zeros(20))
+    return Candidate(eff, props, shown, fits, [[5.0]] * 3, r_cur, joint)
+
+
+def test_records_that_disagree_about_an_effect_are_said():
+    """Record A shows the offset and would take it alone; B and C have its lines in their bands and do
+    not show them: the campaign rejects it and says that the records disagree, naming them; when
+    every record shows it, or the record that shows it would not take it alone, they do not disagree."""
+    names = ["A", "B", "C"]
+    clash = contradiction(_candidate([True, False, False], [20.0, 0.0, 0.0]), names, "C: worse", 6.0)
+    assert clash is not None and clash["shown_on"] == ["A"] and clash["absent_from"] == ["B", "C"]
+    assert clash["alone_delta_bic"]["A"] < -6.0 and clash["absent_lines_hz"]["C"] == [15.0, 45.0]
+    assert "not of one hardware" in clash["note"] and "B at 10, 30 Hz" in clash["note"]
+    assert contradiction(_candidate([True, True, True], [20.0, 20.0, 20.0]), names, "worse", 6.0) is None
+    assert contradiction(_candidate([True, False, False], [0.5, 0.0, 0.0]), names, "worse", 6.0) is None
 
 
 def test_a_campaign_needs_two_records(tmp_path):

@@ -142,6 +142,7 @@ class Campaign:
         self.accepted: list[Accepted] = []
         self.identified: list[Identification] = []
         self.rejected: list[dict] = []
+        self.contradictions: list[dict] = []
         self.log: list[str] = []
         self.echo = None      # callable(str): progress lines (the command line prints them)
         self.progress = None  # callable(Progress): one call per phase and round
@@ -221,6 +222,10 @@ class Campaign:
                 accepted = self._verify(rnd, cand, cur, k_total)
                 if accepted is not None:
                     break
+            for dbic_pred, cand in options:
+                if dbic_pred > -s.bic_threshold:  # not verified: it does not pay on the joint evidence
+                    self._disagreement(rnd, cand, f"predicted joint dBIC {dbic_pred:+.1f} does not pay for its "
+                                                  f"{cand.fit.k} parameters")
             summary = (f"{len(options)} candidate(s), best predicted dBIC {options[0][0]:+.1f} "
                        f"({options[0][1].effect.label()})") if options else "no candidate matches the residual"
             if accepted is None:
@@ -293,6 +298,16 @@ class Campaign:
         options = [o for o in options if not live.intersection(o[1].effect.after)]
         options.sort(key=lambda o: o[0])
         return options
+
+    def _disagreement(self, rnd: int, cand: Candidate, reason: str) -> None:
+        """Record and say it when the records disagree about a candidate that is not added
+        (:func:`contradiction`); once per effect."""
+        if any(c["label"] == cand.effect.label() for c in self.contradictions):
+            return
+        clash = contradiction(cand, [m.name for m in self.members], reason, self.s.bic_threshold)
+        if clash is not None:
+            self.contradictions.append(clash)
+            self.say(f"round {rnd}: the records disagree about {cand.effect.label()}: {clash['note']}")
 
     def _fit(self, eff, props, shown, cur, lines, k_total, searched) -> Candidate | None:
         fits, line_sets, r_cur, used = [], [], [], []
@@ -441,6 +456,7 @@ class Campaign:
                 reason = f"{m.name}: {r}"
         per = "; ".join(f"{k}: {_short(v)}" for k, v in fit.data.get("per_record", {}).items())
         if reason is not None:
+            self._disagreement(rnd, cand, reason)
             entry = {"label": eff.label(), "name": eff.name, "values": fit.values, "reason": reason,
                      "per_record": fit.data.get("per_record", {})}
             self.rejected.append({**entry, "signature_hz": {m.name: [float(x) for x in p.signature]
@@ -462,6 +478,39 @@ class Campaign:
             accs.append(Accepted(prop, fit, dbic, fracs[i] if cand.shown[i] else frac,
                                  helds[i] if cand.shown[i] else held))
         return accs, evs
+
+
+def contradiction(cand: Candidate, names: list[str], reason: str, threshold: float) -> dict | None:
+    """The records disagree about a rejected candidate: each record whose residual shows its signature
+    would take it alone (its own fit's predicted dBIC pays), while a record whose band holds the
+    effect's lines at its own operating point does not show them.  One hardware cannot have the effect
+    and not have it: the records are not of one hardware, or what the first records show at those
+    lines is not this effect.  None when the records do not disagree so.
+    """
+    shown = [i for i, s in enumerate(cand.shown) if s]
+    absent = [i for i, (s, p) in enumerate(zip(cand.shown, cand.props, strict=True)) if not s and p is not None]
+    if not shown or not absent:
+        return None
+    alone = {}
+    for i in shown:
+        f = cand.fits[i]
+        if f is None:
+            return None
+        d = criteria.delta_bic(f.predicted, cand.r_cur[i], f.k, 0, cand.searched)
+        if d > -threshold:
+            return None
+        alone[names[i]] = d
+    label = cand.effect.label()
+    seen = ", ".join(f"{names[i]} (alone: {_short(cand.fits[i].values)}, predicted dBIC {alone[names[i]]:+.1f})"
+                     for i in shown)
+    lines = "; ".join(f"{names[i]} at {', '.join(f'{f:.4g}' for f in cand.props[i].signature)} Hz" for i in absent)
+    return {"label": label, "shown_on": [names[i] for i in shown], "absent_from": [names[i] for i in absent],
+            "alone_delta_bic": alone, "alone_values": {names[i]: dict(cand.fits[i].values) for i in shown},
+            "absent_lines_hz": {names[i]: [float(f) for f in cand.props[i].signature] for i in absent},
+            "reason": reason,
+            "note": (f"{label} is seen on {seen}, but not where its lines fall in the band of the other records "
+                     f"({lines}); rejected on the joint evidence ({reason}). The records are not of one "
+                     f"hardware, or what they show at those lines is not this effect.")}
 
 
 def _same_fixed(a: dict, b: dict) -> bool:

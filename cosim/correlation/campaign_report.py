@@ -60,6 +60,7 @@ def build_campaign(camp: Campaign) -> dict:
         "missed_lines": missed,
         "fixed_tones": [x for x in missed if x["kind"] == "fixed"],
         "rejected": camp.rejected,
+        "contradictions": camp.contradictions,
         "notes": list(dict.fromkeys(f"{m.name}: {n}" for m in camp.members for n in m.notes)),
         "log": camp.log,
         "model_runs": camp.runs,
@@ -123,6 +124,8 @@ def campaign_markdown(rep: dict, path: Path) -> None:
                                                  zip(x["freq_hz"], x["order_of_f_e"], x["records"], strict=True)))
     if not rep["missed_lines"]:
         md.append("- none above the detection threshold")
+    if rep["contradictions"]:
+        md += ["", "## Records that disagree", ""] + [f"- {c['note']}" for c in rep["contradictions"]]
     md += ["", "## Candidates rejected", ""]
     md += [f"- {r['label']}: {r['reason']}" for r in rep["rejected"]] or ["- none"]
     if rep["notes"]:
