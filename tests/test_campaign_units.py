@@ -108,6 +108,12 @@ def test_records_that_disagree_about_an_effect_are_said():
     assert "not of one hardware" in clash["note"] and "B at 10, 30 Hz" in clash["note"]
     assert contradiction(_candidate([True, True, True], [20.0, 20.0, 20.0]), names, "worse", 6.0) is None
     assert contradiction(_candidate([True, False, False], [0.5, 0.0, 0.0]), names, "worse", 6.0) is None
+    # a mount has no lines of its own: a record cannot lack them (a leave-one-record-out campaign said so)
+    from cosim.correlation.broadband import MountResonance
+
+    mount = _candidate([True, False, False], [20.0, 0.0, 0.0])
+    mount.effect = MountResonance()
+    assert contradiction(mount, names, "worse", 6.0) is None
 
 
 def test_a_campaign_needs_two_records(tmp_path):

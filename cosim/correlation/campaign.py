@@ -420,6 +420,7 @@ class Campaign:
                 reason = f"{m.name}: {r}"
                 break
         dbic = math.nan
+        in_bounds = reason is None  # a value outside its physical range is no disagreement of the records
         if reason is None:
             evs = self.evaluate_all(fit.params, align=not eff.locked)
             new = [m.objective(ev, ls) for m, ev, ls in zip(self.members, evs, cand.lines, strict=True)]
@@ -456,7 +457,8 @@ class Campaign:
                 reason = f"{m.name}: {r}"
         per = "; ".join(f"{k}: {_short(v)}" for k, v in fit.data.get("per_record", {}).items())
         if reason is not None:
-            self._disagreement(rnd, cand, reason)
+            if in_bounds:
+                self._disagreement(rnd, cand, reason)
             entry = {"label": eff.label(), "name": eff.name, "values": fit.values, "reason": reason,
                      "per_record": fit.data.get("per_record", {})}
             self.rejected.append({**entry, "signature_hz": {m.name: [float(x) for x in p.signature]
@@ -481,14 +483,17 @@ class Campaign:
 
 
 def contradiction(cand: Candidate, names: list[str], reason: str, threshold: float) -> dict | None:
-    """The records disagree about a rejected candidate: each record whose residual shows its signature
+    """The records disagree about a rejected line effect: each record whose residual shows its signature
     would take it alone (its own fit's predicted dBIC pays), while a record whose band holds the
     effect's lines at its own operating point does not show them.  One hardware cannot have the effect
     and not have it: the records are not of one hardware, or what the first records show at those
     lines is not this effect.  None when the records do not disagree so.
     """
+    if not isinstance(cand.effect, LineEffect):
+        return None  # a mount or a floor has no lines of its own that a record could lack
     shown = [i for i, s in enumerate(cand.shown) if s]
-    absent = [i for i, (s, p) in enumerate(zip(cand.shown, cand.props, strict=True)) if not s and p is not None]
+    absent = [i for i, (s, p) in enumerate(zip(cand.shown, cand.props, strict=True))
+              if not s and p is not None and p.signature]
     if not shown or not absent:
         return None
     alone = {}
