@@ -304,7 +304,12 @@ class Campaign:
         (:func:`contradiction`); once per effect."""
         if any(c["label"] == cand.effect.label() for c in self.contradictions):
             return
-        clash = contradiction(cand, [m.name for m in self.members], reason, self.s.bic_threshold)
+        from cosim.correlation.report import parameter_unit
+
+        m0 = self.members[0]
+        names = {k for i, f in enumerate(cand.fits) if f is not None and cand.shown[i] for k in f.values}
+        units = {k: parameter_unit(m0, m0.roles[cand.effect.role], k) for k in names}
+        clash = contradiction(cand, [m.name for m in self.members], reason, self.s.bic_threshold, units)
         if clash is not None:
             self.contradictions.append(clash)
             self.say(f"round {rnd}: the records disagree about {cand.effect.label()}: {clash['note']}")
@@ -482,7 +487,8 @@ class Campaign:
         return accs, evs
 
 
-def contradiction(cand: Candidate, names: list[str], reason: str, threshold: float) -> dict | None:
+def contradiction(cand: Candidate, names: list[str], reason: str, threshold: float,
+                  units: dict[str, str | None] | None = None) -> dict | None:
     """The records disagree about a rejected line effect: each record whose residual shows its signature
     would take it alone (its own fit's predicted dBIC pays), while a record whose band holds the
     effect's lines at its own operating point does not show them.  One hardware cannot have the effect
@@ -506,7 +512,13 @@ def contradiction(cand: Candidate, names: list[str], reason: str, threshold: flo
             return None
         alone[names[i]] = d
     label = cand.effect.label()
-    seen = ", ".join(f"{names[i]} (alone: {_short(cand.fits[i].values)}, predicted dBIC {alone[names[i]]:+.1f})"
+    units = units or {}
+
+    def own(values: dict) -> str:
+        return ", ".join(f"{k} = {v:.4g}" + (f" {units[k]}" if units.get(k) not in (None, "", "1") else "")
+                         for k, v in values.items())
+
+    seen = ", ".join(f"{names[i]} (alone: {own(cand.fits[i].values)}, predicted dBIC {alone[names[i]]:+.1f})"
                      for i in shown)
     lines = "; ".join(f"{names[i]} at {', '.join(f'{f:.4g}' for f in cand.props[i].signature)} Hz" for i in absent)
     return {"label": label, "shown_on": [names[i] for i in shown], "absent_from": [names[i] for i in absent],
