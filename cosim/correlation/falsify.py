@@ -9,7 +9,8 @@ report's ``log`` and ``rejected`` list):
   must explain at least ``ratio`` of the same share of the residual on the held-out rest;
 - :func:`phase_lock_reason` -- a drive-locked effect's residual lines keep their phase, referred to
   drive start, from segment to segment of the record; a facility tone near a drive order drifts
-  by ``2 pi delta T`` per segment of length T;
+  by ``2 pi delta T`` per segment of length T, a segment long enough to resolve the signature
+  lines (:func:`segment_length`);
 - :func:`whole_record_reason` -- the whole-record errors (log-spectral distance, NRMSE, every band's
   rms error) do not get worse.
 """

@@ -115,7 +115,7 @@ def serial_inflation(*residuals: np.ndarray, rho_max: float = 0.9) -> float:
     number of points to their effective number (Bretherton et al. 1999, J. Climate 12, eq. 31;
     the conservative limit of a regressor whose own autocorrelation is 1).  The sample ``rho`` of
     ``n`` mean-removed residuals is biased low by about ``(1 + 3 rho) / n`` (Kendall 1954,
-    Biometrika 41), which leaves 46 points at ``rho = 0.7`` covering at 88 % rather than 95 %
+    Biometrika 41), which leaves 46 points at ``rho = 0.7`` covering at 88-90 % rather than 95 %
     (tests/test_correlation_units.py).  It is not added back: on the 23 lines of a mount fit it
     would raise ``rho`` from 0.74 to 0.88 and leave fewer effective points than parameters, so
     that the Student quantile, not the data, would set the interval.
