@@ -306,10 +306,13 @@ class Campaign:
             return
         from cosim.correlation.report import parameter_unit
 
-        m0 = self.members[0]
-        names = {k for i, f in enumerate(cand.fits) if f is not None and cand.shown[i] for k in f.values}
-        units = {k: parameter_unit(m0, m0.roles[cand.effect.role], k) for k in names}
-        clash = contradiction(cand, [m.name for m in self.members], reason, self.s.bic_threshold, units)
+        names = [m.name for m in self.members]
+        if contradiction(cand, names, reason, self.s.bic_threshold) is None:
+            return
+        m0 = self.members[0]  # the units of the values it names, read from the unit's FMU only now
+        keys = {k for i, f in enumerate(cand.fits) if f is not None and cand.shown[i] for k in f.values}
+        clash = contradiction(cand, names, reason, self.s.bic_threshold,
+                              {k: parameter_unit(m0, m0.roles[cand.effect.role], k) for k in keys})
         if clash is not None:
             self.contradictions.append(clash)
             self.say(f"round {rnd}: the records disagree about {cand.effect.label()}: {clash['note']}")
