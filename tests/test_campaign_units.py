@@ -107,7 +107,7 @@ def test_records_that_disagree_about_an_effect_are_said():
     assert clash["alone_delta_bic"]["A"] < -6.0 and clash["absent_lines_hz"]["C"] == [15.0, 45.0]
     assert "not of one hardware" in clash["note"] and "B at 10, 30 Hz" in clash["note"]
     with_units = contradiction(_candidate([True, False, False], [20.0, 0.0, 0.0]), names, "C: worse", 6.0,
-                               {"offset_coil1": "A", "offset_coil2": "A"})
+                               {"offset_coil1": "A", "offset_coil2": "A"}.get)
     assert "offset_coil1 = 0.01 A" in with_units["note"]
     assert contradiction(_candidate([True, True, True], [20.0, 20.0, 20.0]), names, "worse", 6.0) is None
     assert contradiction(_candidate([True, False, False], [0.5, 0.0, 0.0]), names, "worse", 6.0) is None

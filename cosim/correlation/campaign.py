@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -306,13 +307,9 @@ class Campaign:
             return
         from cosim.correlation.report import parameter_unit
 
-        names = [m.name for m in self.members]
-        if contradiction(cand, names, reason, self.s.bic_threshold) is None:
-            return
-        m0 = self.members[0]  # the units of the values it names, read from the unit's FMU only now
-        keys = {k for i, f in enumerate(cand.fits) if f is not None and cand.shown[i] for k in f.values}
-        clash = contradiction(cand, names, reason, self.s.bic_threshold,
-                              {k: parameter_unit(m0, m0.roles[cand.effect.role], k) for k in keys})
+        m0 = self.members[0]
+        clash = contradiction(cand, [m.name for m in self.members], reason, self.s.bic_threshold,
+                              lambda k: parameter_unit(m0, m0.roles[cand.effect.role], k))
         if clash is not None:
             self.contradictions.append(clash)
             self.say(f"round {rnd}: the records disagree about {cand.effect.label()}: {clash['note']}")
@@ -491,12 +488,13 @@ class Campaign:
 
 
 def contradiction(cand: Candidate, names: list[str], reason: str, threshold: float,
-                  units: dict[str, str | None] | None = None) -> dict | None:
+                  unit_of: Callable[[str], str | None] | None = None) -> dict | None:
     """The records disagree about a rejected line effect: each record whose residual shows its signature
     would take it alone (its own fit's predicted dBIC pays), while a record whose band holds the
     effect's lines at its own operating point does not show them.  One hardware cannot have the effect
     and not have it: the records are not of one hardware, or what the first records show at those
-    lines is not this effect.  None when the records do not disagree so.
+    lines is not this effect.  None when the records do not disagree so.  ``unit_of``: a value's unit
+    by its name, asked only when the records disagree (the note gives each value with its unit).
     """
     if not isinstance(cand.effect, LineEffect):
         return None  # a mount or a floor has no lines of its own that a record could lack
@@ -515,10 +513,10 @@ def contradiction(cand: Candidate, names: list[str], reason: str, threshold: flo
             return None
         alone[names[i]] = d
     label = cand.effect.label()
-    units = units or {}
 
     def own(values: dict) -> str:
-        return ", ".join(f"{k} = {v:.4g}" + (f" {units[k]}" if units.get(k) not in (None, "", "1") else "")
+        units = {k: unit_of(k) if unit_of else None for k in values}
+        return ", ".join(f"{k} = {v:.4g}" + (f" {units[k]}" if units[k] not in (None, "", "1") else "")
                          for k, v in values.items())
 
     seen = ", ".join(f"{names[i]} (alone: {own(cand.fits[i].values)}, predicted dBIC {alone[names[i]]:+.1f})"
