@@ -15,7 +15,8 @@ identifies them, from evidence the nominal model already predicts:
   undeclared effect moves is an outlier of the transfer, it must not drag the parameters), each
   within its physical bounds (datasheet spread, :data:`HARDWARE`), and the subset with the lowest
   Bayesian information criterion is kept (a parameter enters only when the record pays for it).
-  Chord steps with the same Jacobian refine it.
+  Chord steps with the same Jacobian refine it, whenever its linearised prediction lowers the criterion
+  at all (:data:`SCREEN_DBIC`: the prediction is rough over the parameters' range, the verification decides).
 - **falsify**: like an effect (:mod:`cosim.correlation.falsify`): no value on a bound, the verified
   BIC drop (full-length run, aligned anew) beyond the threshold, the held-out part explains at least
   ``held_out_ratio`` of the share the fit window explains, and the whole-record errors do not get
@@ -54,6 +55,13 @@ if TYPE_CHECKING:
 MODEL_FLOOR = 0.03   # relative error of a line below which the weight saturates (model form)
 MIN_LINES = 3        # lines the evidence needs (6 residuals for up to 4 parameters + delay)
 MAX_LINES = 12
+# The stage screens on the linearised prediction, then verifies.  A line effect is linear in its coordinates,
+# so its prediction is exact up to the chord steps and the loop screens it at the threshold; the hardware's
+# parameters move the transfer nonlinearly over their range (a line on the output-body resonance moves by a
+# factor 2 for 13 % of stiffness), so their prediction is rough either way (benchmark record 14: predicted -5.9,
+# verified -14.7; record 39: predicted -19.3, verified -2.8).  Every subset predicted to lower the criterion at
+# all is refined and verified; the verified criterion decides against the threshold.
+SCREEN_DBIC = 0.0
 
 
 @dataclass(frozen=True)
@@ -304,14 +312,17 @@ class HardwareIdentification:
                                                 marginal_cov(jac, extra, dcol, r0, prior))
             widen(acc0.fit, hw_std)
         base, best = best_subset(jac, r0, dcol, lo, hi, extra, loss)
-        # the linearised prediction ranks and gates (its first-order step over +-20 % is rough); the verified
-        # criterion, after the chord steps, pays the look-elsewhere term of the subset search too
+        # the linearised prediction ranks and screens (its first-order step over +-20 % is rough, SCREEN_DBIC);
+        # the verified criterion, after the chord steps, decides and pays the look-elsewhere term of the subsets
         shown = [round(f, 2) for f in all_lines[0]] if not many else [len(all_lines[i]) for i in use]
         say(f"{what} on {total} lines {shown}{' Hz' if not many else ' per record'}: predicted dBIC "
             f"{best.bic - base.bic:+.1f} for {[params[i].name for i in best.subset]}")
-        if not best.subset or best.bic - base.bic > -ctx0.s.bic_threshold:
-            say(f"{what}: no nominal parameter pays for itself; they stay")
+        if not best.subset or best.bic - base.bic >= SCREEN_DBIC:
+            say(f"{what}: no nominal parameter is predicted to lower the criterion; they stay")
             return curs, None
+        if best.bic - base.bic > -ctx0.s.bic_threshold:
+            say(f"{what}: the linearised prediction does not reach the threshold ({-ctx0.s.bic_threshold:+.1f}) but "
+                f"is rough over the parameters' range; the chord steps and the verification decide")
         sub = list(best.subset)
         x, e, tau = best.x.copy(), best.extra.copy(), best.tau
         q = len(theta)
