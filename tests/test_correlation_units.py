@@ -117,6 +117,26 @@ def test_transfer_error_ignores_lines_the_model_lacks():
     assert e == pytest.approx(math.sqrt(np.mean(np.log([1.1, 0.9, 1.1]) ** 2)), rel=1e-9)
 
 
+def test_transfer_error_report_says_clipped_and_unmeasured():
+    """The fits take the transfer-path error within [3 %, 100 %]; the report gives the measured rms and its
+    line count beside it, and says when no line measured it (the 3 % is then assumed, not measured)."""
+    from cosim.correlation.fit import transfer_error_measured
+    from cosim.correlation.outputs import transfer_text
+
+    fl = np.full(3, 1e-3)
+    d, m = np.array([1.0, 0.5, 0.2]), np.array([4.0, 2.0, 0.8])  # a factor 4 on every line: ln 4 = 1.39 rms
+    meas, n = transfer_error_measured(d, m, fl)
+    assert meas == pytest.approx(math.log(4.0)) and n == 3 and transfer_error(d, m, fl) == 1.0
+    text = transfer_text({"transfer_path_error": 1.0, "transfer_path_error_measured": meas, "transfer_path_lines": n})
+    assert "138.6 %" in text and "over 3 line(s)" in text and "taken as 100.0 %" in text
+    lacking = np.full(3, 1e-9)
+    assert transfer_error_measured(d, lacking, fl) == (None, 0) and transfer_error(d, lacking, fl) == 0.03
+    text = transfer_text({"transfer_path_error": 0.03, "transfer_path_error_measured": None, "transfer_path_lines": 0})
+    assert "assumed" in text and "not measured" in text
+    exact = transfer_text({"transfer_path_error": 0.2, "transfer_path_error_measured": 0.2, "transfer_path_lines": 5})
+    assert exact == "20.0 % rms of ln(model / record) over 5 line(s)"
+
+
 def test_phase_coherence_tells_a_locked_line_from_a_drifting_tone():
     fs, seg = 2000.0, 4000
     t = np.arange(4 * seg) / fs
@@ -404,3 +424,17 @@ def test_an_unexplained_line_the_model_makes_too_is_not_called_a_facility_tone()
     drive_line, tone = unexplained(cor, None)
     assert "the model has this line too (75 % of the record's amplitude)" in drive_line["note"]
     assert "facility or structural tone" in tone["note"] and drive_line["kind"] == tone["kind"] == "fixed"
+
+
+def test_slow_drive_high_electrical_orders_are_named():
+    """At 20 full steps/s (f_e = 5 Hz) a 500 Hz band holds 100 electrical orders; the detent's 48 f_e line
+    at 240 Hz is a drive order, not "fixed".  The default stays 40 orders (the identification's evidence);
+    the wave-generator orders keep their own limit, and a frequency between orders stays fixed."""
+    from cosim.analysis.drive_orders import DriveFrequencies
+
+    slow = DriveFrequencies(step_rate=20.0, microsteps=64)
+    assert slow.order_of(240.0, 0.25) is None
+    assert slow.order_of(240.0, 0.25, max_electrical=100) == "48 f_e"
+    assert slow.order_of(242.5, 0.25, max_electrical=100) is None
+    assert slow.order_of(200.0, 0.25) == slow.order_of(200.0, 0.25, max_electrical=100) == "40 f_e"
+    assert slow.order_of(505.0, 0.25, max_electrical=100) is None

@@ -57,9 +57,14 @@ class DriveFrequencies:
     def named(self) -> dict[str, float]:
         return {"f_e": self.f_e, "f_s": self.f_s, "f_mu": self.f_mu, "f_wg": self.f_wg, "f_out": self.f_out}
 
-    def order_of(self, f: float, tol_hz: float, max_harmonic: int = 40, resolvable: bool = False) -> str | None:
+    def order_of(self, f: float, tol_hz: float, max_harmonic: int = 40, resolvable: bool = False,
+                 max_electrical: int | None = None) -> str | None:
         """``f`` as an order of a drive frequency (``"3 f_e"``, ``"4 f_e + 1 f_wg"``, ``"2 f_wg"``),
         or None (a fixed frequency).  Electrical orders are tried first (most lines are there).
+
+        ``max_harmonic``: highest order named (``4 max_harmonic`` of ``f_wg``, sidebands of electrical
+        orders up to it); ``max_electrical``: highest plain electrical order, when it must reach further
+        (a slow drive: at 20 full steps/s, 5 Hz, a 500 Hz band holds 100 electrical orders).
 
         ``resolvable``: only drive frequencies at least ``2 tol_hz`` apart from their neighbours
         count (with a coarser resolution every frequency is within ``tol_hz`` of some harmonic of a
@@ -70,7 +75,9 @@ class DriveFrequencies:
             if base <= 0 or (resolvable and base < 2.0 * tol_hz):
                 continue
             n = round(f / base)
-            if 1 <= n <= max_harmonic * (4 if name == "f_wg" else 1) and abs(f - n * base) <= tol_hz:
+            top = max_harmonic * 4 if name == "f_wg" else (max_electrical or max_harmonic) if name == "f_e" \
+                else max_harmonic
+            if 1 <= n <= top and abs(f - n * base) <= tol_hz:
                 err = abs(f - n * base)
                 if best is None or err < best[0]:
                     best = (err, f"{n} {name}")

@@ -159,17 +159,23 @@ def polar_std(c: float, s: float, cov2: np.ndarray) -> tuple[float, float]:
     return math.sqrt(max(float(ga @ cov2 @ ga), 0.0)), math.sqrt(max(float(gp @ cov2 @ gp), 0.0))
 
 
-def transfer_error(measured: np.ndarray, model: np.ndarray, floor: np.ndarray, lo: float = 0.03,
-                   hi: float = 1.0) -> float:
-    """Relative error of the model's transfer path, from the lines it already predicts.
-
-    RMS of ``ln(model / measured)`` over the lines where both stand 10 times above the floor
-    (a line the model lacks tells nothing about its transfer), clipped to ``[lo, hi]`` (``hi = 1``:
-    the model's lines off by a factor e rms, beyond which a model does not describe the hardware);
-    ``lo`` when no line qualifies.
-    """
+def transfer_error_measured(measured: np.ndarray, model: np.ndarray, floor: np.ndarray) -> tuple[float | None, int]:
+    """RMS of ``ln(model / measured)`` over the lines where both stand 10 times above the floor, unclipped,
+    and the count of those lines; ``(None, 0)`` when no line qualifies (a line the model lacks tells
+    nothing about its transfer)."""
     ok = (measured > 10 * floor) & (model > 10 * floor)
     if ok.sum() == 0:
-        return lo
-    e = float(np.sqrt(np.mean(np.log(model[ok] / measured[ok]) ** 2)))
-    return float(min(max(e, lo), hi))
+        return None, 0
+    return float(np.sqrt(np.mean(np.log(model[ok] / measured[ok]) ** 2))), int(ok.sum())
+
+
+def transfer_error(measured: np.ndarray, model: np.ndarray, floor: np.ndarray, lo: float = 0.03,
+                   hi: float = 1.0) -> float:
+    """Relative error of the model's transfer path, from the lines it already predicts, as the fits use it.
+
+    :func:`transfer_error_measured` clipped to ``[lo, hi]`` (``hi = 1``: the model's lines off by a
+    factor e rms, beyond which a model does not describe the hardware); ``lo`` when no line qualifies.
+    The report gives the measured value and its line count beside it.
+    """
+    e, _ = transfer_error_measured(measured, model, floor)
+    return lo if e is None else float(min(max(e, lo), hi))

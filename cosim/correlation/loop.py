@@ -39,7 +39,7 @@ import cosim.correlation.rivals as rivals
 from cosim.analysis.drive_orders import DriveFrequencies
 from cosim.analysis.records import LOAD_CHANNELS, Record, sidecar_warnings
 from cosim.correlation.effects import Effect, Fit, Proposal, catalogue
-from cosim.correlation.fit import transfer_error
+from cosim.correlation.fit import transfer_error, transfer_error_measured
 from cosim.correlation.identify import HardwareIdentification, Identification
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
 from cosim.correlation.residual import Evaluation, Window
@@ -132,7 +132,9 @@ class Correlator:
         w = self.win["fit"]
         self.s_threshold = detection_threshold(int(self.in_band(w.f).sum()), self.s.alpha)
         self.white_psd = (self.op.noise_floor_rms or 0.0) ** 2 / (self.fs / 2)
-        self.transfer_eps = 0.03
+        self.transfer_eps = 0.03  # until measured (measure_transfer): the model-form floor of a line's transfer
+        self.transfer_measured: float | None = None
+        self.transfer_lines = 0
         self.delay = 0.0
         self.accepted: list[Accepted] = []
         self.identified: list[Identification] = []
@@ -290,9 +292,18 @@ class Correlator:
             model_amp = float(abs(self.model_lines(ev, [fi], part)[0]))
             if w.a[i] - model_amp > 3 * 1.2 * w.fl[i] and w.a[i] > 1.25 * model_amp:
                 out.append({"freq_hz": fi, "amplitude": float(w.a[i]), "model": model_amp, "floor": float(w.fl[i]),
-                            "order": self.drive.order_of(fi, tol)})
+                            "order": self.line_order(fi, tol)})
         out.sort(key=lambda d: -(d["amplitude"] - d["model"]))
         return out[: self.s.max_lines]
+
+    def line_order(self, f: float, tol: float) -> str | None:
+        """The name of a record line as a drive order (:meth:`DriveFrequencies.order_of`), every electrical
+        order of the band counted: the report's name of a line, not a decision (the identification's
+        evidence keeps the default 40 orders).  A slow drive's high orders are the detent's and the
+        micro-steps' harmonics, not facility tones."""
+        f_e = self.drive.f_e
+        top = max(40, math.ceil(self.f_hi / f_e)) if f_e > 0 else None
+        return self.drive.order_of(f, tol, max_electrical=top)
 
     def strong_lines(self, part: str = "fit", count: int | None = None) -> list[float]:
         w = self.win[part]
@@ -369,10 +380,13 @@ class Correlator:
         residual lines it misses, :func:`cosim.correlation.fit.transfer_error`); returns the line count."""
         missing = [r["freq_hz"] for r in self.residual_lines(cur)]
         strong = [f for f in self.strong_lines(count=16) if all(abs(f - g) > self.tol_hz for g in missing)]
-        self.transfer_eps = transfer_error(np.abs(self.record_lines(strong)), np.abs(self.model_lines(cur, strong)),
-                                           self.line_floor(strong))
+        d, m, fl = np.abs(self.record_lines(strong)), np.abs(self.model_lines(cur, strong)), self.line_floor(strong)
+        self.transfer_eps = transfer_error(d, m, fl)
+        self.transfer_measured, self.transfer_lines = transfer_error_measured(d, m, fl)
+        meas = "none of them stands 10x above the floor in both" if self.transfer_measured is None else \
+            f"measured {100 * self.transfer_measured:.1f} % over {self.transfer_lines}"
         self.say(f"transfer-path error from the {len(strong)} strong lines the model predicts: "
-                 f"{100 * self.transfer_eps:.1f} %")
+                 f"{100 * self.transfer_eps:.1f} % ({meas})")
         return len(strong)
 
     # --- the loop -----------------------------------------------------------------------------

@@ -58,6 +58,18 @@ def write_scenario(sc: Scenario, params: dict[str, object], path: Path, title: s
     return path
 
 
+def transfer_text(rep: dict) -> str:
+    """The transfer-path error as the fits use it, with what it was measured on: the rms over the strong lines
+    the model predicts, clipped to the fits' range (a clipped value is said to be one), or the model-form
+    floor assumed when no such line stands 10 times above the floor."""
+    eps, meas = rep["transfer_path_error"], rep.get("transfer_path_error_measured")
+    n = rep.get("transfer_path_lines", 0)
+    if meas is None:
+        return f"{100 * eps:.1f} % assumed (no strong line that the model predicts too: not measured)"
+    text = f"{100 * meas:.1f} % rms of ln(model / record) over {n} line(s)"
+    return text if abs(meas - eps) <= 1e-12 * max(eps, 1e-300) else f"{text}, taken as {100 * eps:.1f} % in the fits"
+
+
 def _iv(iv) -> str:
     return "" if not iv else f" [{iv[0]:.3g}, {iv[1]:.3g}]"
 
@@ -96,7 +108,7 @@ def write_markdown(rep: dict, path: Path) -> None:
           f"(family-wise false alarm {det['false_alarm_probability']:.0%} over {det['bins_tested']} bins), "
           "above the model by 3 noise amplitudes and 25 %.",
           f"Fit window {rep['fit_window_s']:.2f} s, held out {rep['held_out_s']:.2f} s; errors on the whole record. "
-          f"Transfer-path error of the model (its strong lines): {100 * rep['transfer_path_error']:.1f} %.", "",
+          f"Transfer-path error of the model (its strong lines): {transfer_text(rep)}.", "",
           "## Error before and after (whole record)", "",
           "| metric | before | after |", "|---|---|---|",
           f"| log-spectral distance [dB] | {eb['log_spectral_distance_db']:.2f} | "

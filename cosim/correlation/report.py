@@ -60,7 +60,7 @@ def errors(cor: Correlator, ev: Evaluation, lines: list[float] | None = None) ->
             tol = cor.s.line_tol_bins * cor.fs / len(d)
             entry["lines"] = [{"freq_hz": float(f), "measured": float(a), "model": float(b), "unit": unit,
                                "error_pct": float(100 * (b - a) / a) if a > 0 else None,
-                               "order": cor.drive.order_of(f, tol)} for f, a, b in zip(lines, dl, ml, strict=True)]
+                               "order": cor.line_order(f, tol)} for f, a, b in zip(lines, dl, ml, strict=True)]
         out[ch] = entry
     return out
 
@@ -224,6 +224,8 @@ def build(cor: Correlator) -> dict:
         "drive_frequencies_hz": cor.drive.named(),
         "alignment_delay_s": cor.delay,
         "transfer_path_error": cor.transfer_eps,
+        "transfer_path_error_measured": cor.transfer_measured,
+        "transfer_path_lines": cor.transfer_lines,
         "model_runs": cor.runner.runs,
         "simulated_s": cor.runner.simulated_s,
         "fit_window_s": cor.fit_n / cor.fs,
