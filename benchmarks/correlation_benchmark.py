@@ -1,6 +1,6 @@
 """Correlation benchmark: records the model did not make, with its detection and false-discovery rates.
 
-    python benchmarks/correlation_benchmark.py [--quick] [--out DIR] [--only N ...]
+    python benchmarks/correlation_benchmark.py [--quick] [--out DIR] [--only N ...] [--seed N]
 
 Every record comes from the test bench's hardware emulator (:mod:`cosim.testbench.emulator`):
 physics independent of the FMUs with other modelling choices (friction law and regularisation,
@@ -16,6 +16,10 @@ effects added (an effect that was not injected) and the facility tones (listed u
 false effect on at most 5 % of records; every injected effect found in at least 90 % of its
 records and sized within 25 %; tones unexplained in at least 95 %; intervals cover the truth in at
 least 90 %.  Results: ``DIR/benchmark.json`` and the table on stdout (docs/correlation.md).
+
+``--seed`` draws another benchmark of the same design (operating points and kinds; new hardware,
+effect sizes, modelling choices, tones and noise): the default seed's 42 records have guided the
+loop's development, a new seed's have not (a held-out benchmark).
 """
 
 from __future__ import annotations
@@ -309,8 +313,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--update", help="an earlier benchmark.json: run only --only records again, keep the others' "
                     "scores, print the whole table (the plan is deterministic)")
+    ap.add_argument("--seed", type=int, default=2026, help="seed of the plan (default 2026, the development set; "
+                    "another seed draws a held-out benchmark of the same design)")
     args = ap.parse_args(argv)
-    cases = plan()
+    cases = plan(args.seed)
     if args.quick:
         seen, sub = set(), []
         for c in cases:
@@ -327,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
         keep = json.loads(Path(args.update).read_text())["scores"]
         redo = {c["index"] for c in cases}
         scores = [sc for sc in keep if sc["index"] not in redo]
-        cases_all = plan()
+        cases_all = plan(args.seed)
     t0 = time.perf_counter()
     for c in cases:
         r = run_case(c, out, args.workers)
