@@ -281,6 +281,7 @@ def table(scores: list[dict]) -> str:
     ok_tones = sum(t["unexplained"] and not t["fitted"] for t in tones)
     clean = [s for s in scores if s["kind"] in ("clean", "tone", "tone_near_order")]
     ups = [c for s in scores for c in s["update_checks"]]
+    finals = [c for s in scores for c in {c["parameter"]: c for c in s["update_checks"]}.values()]
     lines += ["", f"- records: {nrec} over {len({s['op'] for s in scores})} operating points",
               f"- records with a false effect added: {len(false)} ({100 * len(false) / max(nrec, 1):.1f} %, target "
               "<= 5 %): " + (", ".join(f"#{s['index']} {s['kind']} -> {'+'.join(s['false'])}" for s in false)
@@ -295,6 +296,10 @@ def table(scores: list[dict]) -> str:
               f"{len(ups)}; true value inside the interval: {sum(c['covered'] for c in ups)} of {len(ups)}; false "
               f"(moved away from the true value, which its interval misses): "
               f"{sum(not c['closer'] and not c['covered'] for c in ups)}",
+              f"- the values the correlated model carries (the last update of each parameter: a joint refit "
+              f"supersedes the identification's): toward the true value {sum(c['closer'] for c in finals)} of "
+              f"{len(finals)}, covered {sum(c['covered'] for c in finals)}, false "
+              f"{sum(not c['closer'] and not c['covered'] for c in finals)}",
               "- parameter updates by parameter (after / true): " + (", ".join(
                   f"#{s['index']} {c['parameter']} {c['after'] / c['true']:.3g}x "
                   f"(before {c['before'] / c['true']:.3g}x)"
