@@ -64,6 +64,8 @@ def transfer_text(rep: dict) -> str:
     floor assumed when no such line stands 10 times above the floor."""
     eps, meas = rep["transfer_path_error"], rep.get("transfer_path_error_measured")
     n = rep.get("transfer_path_lines", 0)
+    if "transfer_path_error_measured" not in rep:  # a report written before these keys
+        return f"{100 * eps:.1f} %"
     if meas is None:
         return f"{100 * eps:.1f} % assumed (no strong line that the model predicts too: not measured)"
     text = f"{100 * meas:.1f} % rms of ln(model / record) over {n} line(s)"
