@@ -438,3 +438,27 @@ def test_slow_drive_high_electrical_orders_are_named():
     assert slow.order_of(242.5, 0.25, max_electrical=100) is None
     assert slow.order_of(200.0, 0.25) == slow.order_of(200.0, 0.25, max_electrical=100) == "40 f_e"
     assert slow.order_of(505.0, 0.25, max_electrical=100) is None
+
+
+def test_attribution_caution_names_alternatives_turned_down_by_a_whole_record_test():
+    """An added effect gets ``alternatives`` and a note when a candidate on a shared line passed the verified
+    criterion, the held-out and the phase-lock tests and only a whole-record test turned it down, in the same
+    round or before; not for a candidate rejected earlier in its tests, on other lines, or in a later round."""
+    from cosim.correlation.report import attribution_cautions
+
+    added = [{"label": "phase_current_offset", "signature_hz": [5.0, 15.0, 25.0], "round": 1}]
+    rejected = [
+        {"label": "torque_harmonic (K=4)", "signature_hz": [15.0, 25.0], "round": 1, "stage": "whole_record",
+         "verified_dbic": -250.0, "reason": "the [5:20] Hz band rms error gets worse (-1.8 -> -2.9 dB)"},
+        {"label": "torque_harmonic (K=2)", "signature_hz": [5.0, 15.0], "round": 1, "stage": "held_out",
+         "verified_dbic": -90.0, "reason": "it explains 20 % of its residual on the held-out part"},
+        {"label": "phase_gain_imbalance", "signature_hz": [10.0, 30.0], "round": 1, "stage": "whole_record",
+         "verified_dbic": -20.0, "reason": "the whole-record NRMSE gets worse"},
+        {"label": "torque_harmonic (K=3)", "signature_hz": [10.0, 20.0, 25.0], "round": 2, "stage": "whole_record",
+         "verified_dbic": -9.0, "reason": "the whole-record NRMSE gets worse"},
+    ]
+    notes = attribution_cautions(added, rejected, tol_hz=0.1)
+    assert [a["label"] for a in added[0]["alternatives"]] == ["torque_harmonic (K=4)"]
+    assert len(notes) == 1 and "torque_harmonic (K=4)" in notes[0] and "-250.0" in notes[0]
+    alone = [{"label": "phase_current_offset", "signature_hz": [5.0, 15.0, 25.0], "round": 1}]
+    assert attribution_cautions(alone, rejected[1:], tol_hz=0.1) == [] and "alternatives" not in alone[0]

@@ -61,6 +61,7 @@ class Accepted:
     delta_bic: float
     explained_fraction: float
     held_out_fraction: float
+    round: int = 0  # the loop's round that kept it (0: not a round of the single-record loop)
 
 
 MIN_RECORD_S = 2.0  # s: a fit window and a held-out part of at least 1 s each (a 1 s window resolves 5 Hz lines)
@@ -513,8 +514,9 @@ class Correlator:
         eff = prop.effect
         fit = eff.refine(self, prop, fit, cur, lines)
         reason = falsify.out_of_bounds(eff.bounds(self), fit.values)
-        ev = None
+        ev, dbic, stage = None, None, "bounds"  # stage: the test that rejects it (report: attribution cautions)
         if reason is None:
+            stage = "verification"
             # an effect that is not locked to the drive (a mount) also shifts the phase of every line:
             # the alignment delay, a nuisance parameter of the facility's chain, is estimated anew
             ev = self.evaluate(fit.params, align=not eff.locked, beside=self._joint_variants(prop, fit))
@@ -522,22 +524,27 @@ class Correlator:
             reason = None if dbic <= -self.s.bic_threshold else \
                 f"verified dBIC {dbic:+.1f} does not pay for its {fit.k} parameters"
         if reason is None:
+            stage = "held_out"
             frac, held = falsify.held_out(self, prop, cur, ev, lines)
             reason = falsify.held_out_reason(frac, held, self.s.held_out_ratio)
         if reason is None and eff.locked:
+            stage = "phase_lock"
             reason = falsify.phase_lock_reason(self, prop, cur, self.s.min_phase_coherence)
         if reason is None:
+            stage = "whole_record"
             reason = falsify.whole_record_reason(self, cur, ev, eff.nrmse_test)
         if reason is None:
+            stage = "effect_check"
             reason = eff.check(self, prop, fit, cur, ev)
         if reason is not None:
             self.rejected.append({"label": eff.label(), "name": eff.name, "values": fit.values, "reason": reason,
-                                  "signature_hz": [float(x) for x in prop.signature]})
+                                  "signature_hz": [float(x) for x in prop.signature], "round": rnd,
+                                  "stage": stage, "verified_dbic": dbic})
             self.say(f"round {rnd}: {eff.label()} {_short(fit.values)} rejected: {reason}")
             return None
         self.say(f"round {rnd}: {eff.label()} {_short(fit.values)} passes its tests (verified dBIC {dbic:+.1f}; "
                  f"explains {100 * frac:.0f} % of its residual in the fit window, {100 * held:.0f} % held out)")
-        return Accepted(prop, fit, dbic, frac, held), ev
+        return Accepted(prop, fit, dbic, frac, held, rnd), ev
 
 
 def best_kept(identified: list[Identification], accepted: list[Accepted]) -> tuple[float | None, str | None]:

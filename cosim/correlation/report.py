@@ -162,6 +162,36 @@ def resonance_cautions(effects_added: list[dict], f_res: float | None) -> list[s
     return out
 
 
+def attribution_cautions(effects_added: list[dict], rejected: list[dict], tol_hz: float) -> list[str]:
+    """Mark each added effect whose lines another candidate also explained (``alternatives``) and say so.
+
+    An alternative shares a signature line, was tried in the same round or before, and passed the
+    verified criterion, the held-out test and the phase-lock test: only a whole-record test (a band's
+    level, the NRMSE, the log-spectral distance) turned it down.  That test guards the model, it does
+    not attribute lines: with the transfer wrong where the lines are (an output-body resonance), the
+    true effect can fail it and another on the same orders pass (docs/correlation.md, held-out
+    benchmark, record 16).  So the report says that this record alone does not attribute those lines
+    with certainty.  Nothing is decided here."""
+    out = []
+    for e in effects_added:
+        rnd = e.get("round", 0)
+        alts = [r for r in rejected if r.get("stage") == "whole_record" and r["label"] != e["label"]
+                and (rnd == 0 or r.get("round", 0) <= rnd)
+                and any(abs(a - b) <= tol_hz for a in r["signature_hz"] for b in e["signature_hz"])]
+        if not alts:
+            continue
+        e["alternatives"] = [{"label": r["label"], "verified_dbic": r.get("verified_dbic"), "reason": r["reason"]}
+                             for r in alts]
+        said = "; ".join(f"{r['label']} (verified dBIC {r['verified_dbic']:+.1f}; rejected: {r['reason']})"
+                         if r.get("verified_dbic") is not None else f"{r['label']} (rejected: {r['reason']})"
+                         for r in alts)
+        out.append(f"{e['label']}: its lines were also explained by {said}; only a whole-record test turned "
+                   f"{'that one' if len(alts) == 1 else 'those'} down, which guards the model and does not attribute "
+                   f"lines: this record alone does not tell them apart with certainty; a record at another step rate "
+                   f"(a joint correlation of both) does")
+    return out
+
+
 def build(cor: Correlator) -> dict:
     """The report (``correlation_report.json``); runs the final full-length comparison."""
     before, after = cor.baseline, cor.final
@@ -200,9 +230,10 @@ def build(cor: Correlator) -> dict:
                                   "parameter_units": {k: parameter_unit(cor, unit, k) for k in fit.values},
                                   "intervals": iv, "signature_hz": [float(x) for x in a.proposal.signature],
                                   "explained_fraction": a.explained_fraction, "held_out_fraction": a.held_out_fraction,
-                                  "delta_bic": a.delta_bic, "searched": a.proposal.searched,
+                                  "delta_bic": a.delta_bic, "searched": a.proposal.searched, "round": a.round,
                                   "fixed": {k.split(".", 1)[1]: v for k, v in a.proposal.fixed.items()}})
-    notes = list(cor.notes) + resonance_cautions(effects_added, cor.output_body_resonance(after))
+    notes = list(cor.notes) + resonance_cautions(effects_added, cor.output_body_resonance(after)) + \
+        attribution_cautions(effects_added, cor.rejected, cor.tol_hz)
     floor_level = {ch: float(np.median(w.fl[cor.in_band(w.f)])) for ch in cor.meas_full} if cor.primary else {}
     return {
         "record": cor.rec.path.name,
