@@ -169,13 +169,15 @@ def transfer_error_measured(measured: np.ndarray, model: np.ndarray, floor: np.n
     return float(np.sqrt(np.mean(np.log(model[ok] / measured[ok]) ** 2))), int(ok.sum())
 
 
+def clip_transfer(e: float | None, lo: float = 0.03, hi: float = 1.0) -> float:
+    """The transfer-path error as the fits use it: a measured rms (:func:`transfer_error_measured`) clipped to
+    ``[lo, hi]`` (``hi = 1``: the model's lines off by a factor e rms, beyond which a model does not describe
+    the hardware); ``lo`` when no line measured it (None).  The report gives the measured value beside it."""
+    return lo if e is None else float(min(max(e, lo), hi))
+
+
 def transfer_error(measured: np.ndarray, model: np.ndarray, floor: np.ndarray, lo: float = 0.03,
                    hi: float = 1.0) -> float:
-    """Relative error of the model's transfer path, from the lines it already predicts, as the fits use it.
-
-    :func:`transfer_error_measured` clipped to ``[lo, hi]`` (``hi = 1``: the model's lines off by a
-    factor e rms, beyond which a model does not describe the hardware); ``lo`` when no line qualifies.
-    The report gives the measured value and its line count beside it.
-    """
-    e, _ = transfer_error_measured(measured, model, floor)
-    return lo if e is None else float(min(max(e, lo), hi))
+    """Relative error of the model's transfer path, from the lines it already predicts, as the fits use it:
+    :func:`transfer_error_measured` through :func:`clip_transfer`."""
+    return clip_transfer(transfer_error_measured(measured, model, floor)[0], lo, hi)

@@ -39,7 +39,7 @@ import cosim.correlation.rivals as rivals
 from cosim.analysis.drive_orders import DriveFrequencies
 from cosim.analysis.records import LOAD_CHANNELS, Record, sidecar_warnings
 from cosim.correlation.effects import Effect, Fit, Proposal, catalogue
-from cosim.correlation.fit import transfer_error, transfer_error_measured
+from cosim.correlation.fit import clip_transfer, transfer_error_measured
 from cosim.correlation.identify import HardwareIdentification, Identification
 from cosim.correlation.operating import CONFIGURATIONS, SCENARIO_DIR, OperatingPoint, operating_overrides, unit_roles
 from cosim.correlation.residual import Evaluation, Window
@@ -382,8 +382,8 @@ class Correlator:
         missing = [r["freq_hz"] for r in self.residual_lines(cur)]
         strong = [f for f in self.strong_lines(count=16) if all(abs(f - g) > self.tol_hz for g in missing)]
         d, m, fl = np.abs(self.record_lines(strong)), np.abs(self.model_lines(cur, strong)), self.line_floor(strong)
-        self.transfer_eps = transfer_error(d, m, fl)
         self.transfer_measured, self.transfer_lines = transfer_error_measured(d, m, fl)
+        self.transfer_eps = clip_transfer(self.transfer_measured)
         meas = "none of them stands 10x above the floor in both" if self.transfer_measured is None else \
             f"measured {100 * self.transfer_measured:.1f} % over {self.transfer_lines}"
         self.say(f"transfer-path error from the {len(strong)} strong lines the model predicts: "

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cosim.analysis.spectra import DEFAULT_BANDS, power_spectral_density
+from cosim.correlation.rivals import shared_lines
 from cosim.correlation.spectral import complex_lines, merge_lines
 
 if TYPE_CHECKING:
@@ -177,7 +178,7 @@ def attribution_cautions(effects_added: list[dict], rejected: list[dict], tol_hz
         rnd = e.get("round", 0)
         alts = [r for r in rejected if r.get("stage") == "whole_record" and r["label"] != e["label"]
                 and (rnd == 0 or r.get("round", 0) <= rnd)
-                and any(abs(a - b) <= tol_hz for a in r["signature_hz"] for b in e["signature_hz"])]
+                and shared_lines(r["signature_hz"], e["signature_hz"], tol_hz)]
         if not alts:
             continue
         e["alternatives"] = [{"label": r["label"], "verified_dbic": r.get("verified_dbic"), "reason": r["reason"]}

@@ -42,9 +42,14 @@ def rival(ctx: Correlator, options: list[tuple[float, Proposal, Fit]], i: int
     return None
 
 
+def shared_lines(sig_a, sig_b, tol_hz: float) -> list[float]:
+    """Hz: the lines of ``sig_a`` that ``sig_b`` has too (within ``tol_hz``)."""
+    return sorted({round(float(a), 3) for a in sig_a if any(abs(a - b) <= tol_hz for b in sig_b)})
+
+
 def _shared(ctx: Correlator, sig_a, sig_b) -> list[float]:
-    """Hz: the lines of ``sig_a`` that ``sig_b`` has too (within the line tolerance)."""
-    return sorted({round(float(a), 3) for a in sig_a if any(abs(a - b) <= ctx.tol_hz for b in sig_b)})
+    """Hz: the lines of ``sig_a`` that ``sig_b`` has too (within the record's line tolerance)."""
+    return shared_lines(sig_a, sig_b, ctx.tol_hz)
 
 
 def _reject(ctx: Correlator, acc: Accepted, reason: str) -> None:
